@@ -57,8 +57,10 @@ import torch
 from models.network import ROAD_CURVED, JUNCTION_COMPLEX, RoadNetwork
 from models.preferences import TRAFFIC_HIGH_OCCUPANCY
 from models.snapshot import Snapshot
+from models.travel_time import TRAVEL_TIME_TIME_CONSTANT_S
 
-FEATURE_SPEC_VERSION = 1
+FEATURE_SPEC_VERSION = 2
+"""2: travel_time is the cycle-averaged value of ``models.travel_time`` (1 was SUMO's last step)."""
 
 CAR_SPACE_M = 7.5
 MAX_LANES = 3
@@ -74,7 +76,7 @@ EDGE_FEATURES: tuple[tuple[str, str], ...] = (
     ("occupancy", "occupancy fraction, clipped 0..1"),
     ("vehicle_density", "vehicle_count / capacity (length*lanes/7.5 m, at least 1), clipped 0..1"),
     ("speed_ratio", "mean_speed / speed_limit, clipped 0..1.5"),
-    ("travel_time_ratio", "log(clip(travel_time / free_flow_time, 0.5, 50)) / log(50)"),
+    ("travel_time_ratio", "log(clip(travel_time / free_flow_time, 0.5, 50)) / log(50); travel_time averaged over signal cycles"),
     ("lanes", "min(lanes, 3) / 3"),
     ("length_ratio", "log(clip(length / network median edge length, 1/20, 20)) / log(20)"),
     ("road_curved", "1 if road_type is curved else 0"),
@@ -111,6 +113,7 @@ def feature_spec() -> dict[str, Any]:
         "selected": {"name": SELECTED_FEATURE[0], "normalisation": SELECTED_FEATURE[1]},
         "request_node_features": [NODE_FEATURE_NAMES[i] for i in REQUEST_NODE_COLUMNS],
         "traffic_high_occupancy": TRAFFIC_HIGH_OCCUPANCY,
+        "travel_time_time_constant_s": TRAVEL_TIME_TIME_CONSTANT_S,
     }
 
 

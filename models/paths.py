@@ -25,7 +25,10 @@ search honours that exactly (see the weights q below), so the fastest candidate'
 ``actual_time`` is the true minimum of this model over the routes SUMO allows.
 
 **Ideal time** Ti sums length / speed limit over the path, and **actual time** Ta sums the cost
-above, as the paper's reward needs (Ti has no junction or signal time).
+above, as the paper's reward needs (Ti has no junction or signal time). A *request's* ideal time
+(``CandidateGenerator.ideal_time``) is the least such Ti over every allowed route between its two
+junctions: the reward compares each candidate's Ta with it, so that all candidates of a request
+are measured against the same best case.
 
 **Allowed turns.** SUMO forbids some turns (OSM turn restrictions, lanes that do not connect,
 U-turns), and a vehicle cannot drive a route that makes one. So the search runs on the
@@ -72,6 +75,8 @@ nodes of the edge-based graph, so each parallel road can be a candidate of its o
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from numbers import Integral
@@ -118,6 +123,8 @@ def signal_wait(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
 
 
 QUEUE_DISCHARGE_SPEED_MPS = 1.0
+IDEAL_TIME_CACHE_SIZE = 1024
+"""Destinations whose free-flow distance field ``CandidateGenerator.ideal_time`` keeps (E floats each)."""
 
 
 def edge_travel_times(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
@@ -262,6 +269,10 @@ class CandidateGenerator:
         self._in_start = np.searchsorted(network.edge_to[self._in_order], np.arange(n + 1))
         self._length = network.length.astype(np.float64)
         self._length_forward = self._forward(self._length[self._turn_from])
+        self._free_flow = network.free_flow_time.astype(np.float64)
+        self._free_flow_backward = self._backward(np.maximum(self._free_flow[self._bwd_head], 1e-9))
+        # Free-flow times never change, so one backward search per destination serves every source.
+        self._ideal_times_to = functools.lru_cache(maxsize=IDEAL_TIME_CACHE_SIZE)(self._search_ideal_times_to)
 
     # ---- public queries ----------------------------------------------------------------------
 
@@ -305,6 +316,37 @@ class CandidateGenerator:
         paths = [self._evaluate(edges, junctions, travel, wait) for edges, junctions in chosen.paths]
         paths.sort(key=lambda p: p.actual_time)
         return paths
+
+    def ideal_time(self, source: int, destination: int) -> float:
+        """The request's Ti: least free-flow seconds from ``source`` to ``destination`` over the
+        routes SUMO allows (length / speed limit, no junction or signal time).
+
+        Raises RouteQueryError for bad indices, UnreachableError when no path exists.
+        """
+        source, destination = self._check_pair(source, destination)
+        to_destination = self._ideal_times_to(destination)
+        departing = self._departing(source)
+        best = float((self._free_flow[departing] + to_destination[departing]).min()) if departing.size else math.inf
+        if not math.isfinite(best):
+            raise self._unreachable(source, destination)
+        return best
+
+    def ideal_time_from_edge(self, start_edge: int, destination: int) -> float:
+        """``ideal_time`` for a trip that starts by driving ``start_edge`` (a re-plan's start);
+        inf when the destination cannot be reached through that edge."""
+        if not 0 <= int(start_edge) < self._edges:
+            raise RouteQueryError(f"edge index {start_edge} is out of range: the network has {self._edges} edges")
+        destination = self._check_junction("destination", destination)
+        return float(self._free_flow[start_edge] + self._ideal_times_to(destination)[start_edge])
+
+    def _search_ideal_times_to(self, destination: int) -> np.ndarray:
+        """(E,) least free-flow seconds after each edge until ``destination`` (the backward d_t)."""
+        arriving = self._arriving(destination)
+        if arriving.size == 0:
+            return np.full(self._edges, np.inf)
+        dist = dijkstra(self._free_flow_backward, directed=True, indices=arriving, min_only=True)
+        dist.setflags(write=False)
+        return dist
 
     def shortest_distance(self, source: int, destination: int, snapshot: Snapshot) -> CandidatePath:
         """The shortest path by length that makes only allowed turns (the evaluation baseline),
@@ -359,15 +401,16 @@ class CandidateGenerator:
 
     # ---- search helpers ---------------------------------------------------------------------
 
+    def _check_junction(self, name: str, value: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, Integral):
+            raise RouteQueryError(f"{name} must be a junction index (an int; RoadNetwork.junction(id) converts ids), got {value!r}")
+        if not 0 <= value < self._junctions:
+            raise RouteQueryError(f"{name} junction index {value} is out of range: the network has {self._junctions} junctions")
+        return int(value)
+
     def _check_pair(self, source: int, destination: int) -> tuple[int, int]:
-        n = self._junctions
-        for name, value in (("source", source), ("destination", destination)):
-            if isinstance(value, bool) or not isinstance(value, Integral):
-                raise RouteQueryError(
-                    f"{name} must be a junction index (an int; RoadNetwork.junction(id) converts ids), got {value!r}"
-                )
-            if not 0 <= value < n:
-                raise RouteQueryError(f"{name} junction index {value} is out of range: the network has {n} junctions")
+        source = self._check_junction("source", source)
+        destination = self._check_junction("destination", destination)
         if source == destination:
             raise RouteQueryError(
                 f"source and destination are the same junction ({self.network.junction_ids[source]!r}); "

@@ -11,6 +11,10 @@
   The publisher is paced to ``speed`` simulated seconds per wall second (its ``realtime_factor``,
   the same pacing ``edgeroute bridge --realtime-factor`` uses).
 
+Each published snapshot passes through a ``TravelTimeSmoother`` before it is held: requests plan
+on travel times averaged over the last signal cycles (``models.travel_time``), as the models were
+trained. ``latest`` and ``snapshot()`` return that smoothed snapshot.
+
 With no snapshot at all (no bridge, or none published yet) ``snapshot()`` is the network at free
 flow and the state counts as stale.
 """
@@ -27,6 +31,7 @@ from pathlib import Path
 from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from models.snapshot import Snapshot
+from models.travel_time import TravelTimeSmoother
 
 log = logging.getLogger("edgeroute.service.state")
 
@@ -53,6 +58,7 @@ class LiveState:
         self._clock = clock
         self._latest: Snapshot | None = None
         self._free_flow = Snapshot.free_flow(network)
+        self._travel_times = TravelTimeSmoother(network)
         self._unreachable: str | None = None
         self._rejected = 0
         self._lock = threading.Lock()
@@ -70,8 +76,9 @@ class LiveState:
                     snapshot.fingerprint[:12], snapshot.num_edges, self.network.fingerprint[:12], self.network.num_edges,
                 )  # fmt: skip
             return False
+        smoothed = self._travel_times.update(snapshot)
         with self._lock:
-            self._latest = snapshot
+            self._latest = smoothed
             self._unreachable = None
         return True
 

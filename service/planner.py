@@ -243,7 +243,11 @@ class RoutePlan:
     """The route's polyline: (lon, lat) degrees, or (x, y) metres when ``geometry_crs`` is "xy"."""
     length_m: float
     ideal_time: float
-    """Ti: seconds at the speed limits, no junction time."""
+    """The route's free-flow seconds: at the speed limits, no junction time."""
+    best_ideal_time: float
+    """Ti of the request: the least free-flow seconds from the start to the destination over any
+    allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares ``eta`` with
+    it, as in training."""
     eta: float
     """Ta: seconds in the snapshot's traffic, with the expected signal waits."""
     edge_times: list[float]
@@ -330,11 +334,13 @@ class Planner:
         check_snapshot(self.network, snapshot)
         if start_edge is None:
             paths = self.generator.candidates(source, destination, snapshot, k)
+            ideal_time = self.generator.ideal_time(source, destination)
         else:
             paths = self.candidates_from_edge(start_edge, destination, snapshot, k, source=source)
+            ideal_time = self.generator.ideal_time_from_edge(start_edge, destination)
         q_values = self.score(model, snapshot, paths)
         chosen = int(np.argmax(q_values))
-        return self._plan_answer(paths, q_values, chosen, snapshot, model, similarity, driver, stale)
+        return self._plan_answer(paths, q_values, chosen, ideal_time, snapshot, model, similarity, driver, stale)
 
     def score(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath]) -> list[float]:
         """Q-values of candidate paths that share one source and destination (``plan``'s scoring)."""
@@ -542,6 +548,7 @@ class Planner:
         paths: list[CandidatePath],
         q_values: list[float],
         chosen: int,
+        ideal_time: float,
         snapshot: Snapshot,
         model: ActiveModel,
         similarity: float | None,
@@ -555,7 +562,7 @@ class Planner:
         preference = driver if driver is not None else (model.preference if model.reward_weights.satisfaction > 0 else None)
         reward = route_reward_from_snapshot(
             model.reward_weights, net, snapshot, route.edges,
-            ideal_time=route.ideal_time, actual_time=route.actual_time, preference=preference,
+            ideal_time=ideal_time, actual_time=route.actual_time, preference=preference,
         )  # fmt: skip
         geometry, crs = self._geometry(route.edges)
         return RoutePlan(
@@ -564,6 +571,7 @@ class Planner:
             geometry=geometry,
             length_m=route.length_m,
             ideal_time=route.ideal_time,
+            best_ideal_time=ideal_time,
             eta=route.actual_time,
             edge_times=self._edge_times(route, snapshot),
             reward=reward.to_dict(),

@@ -5,6 +5,9 @@ state with the same seed, so it meets the same background traffic and the same r
 requests are drawn on free-flow times, independent of earlier choices). After the last request
 the simulation runs on until the routed vehicles arrive, which gives their realized travel time.
 
+Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
+how much slower than the best free-flow route each policy's route is expected to be.
+
 Policies: shortest distance, fastest by current travel time, greedy best-of-K by immediate
 reward, the generic model, and each preference model.
 """
@@ -48,7 +51,8 @@ def shortest_distance_policy() -> Policy:
 
 
 def fastest_policy() -> Policy:
-    # Candidates are sorted by current travel time, so the first is the fastest path.
+    # Candidates are sorted by their estimated time (cycle-averaged travel times plus the live
+    # signal waits), so the first is the fastest path.
     return Policy("fastest", lambda env, req: req.candidates[0])
 
 
@@ -58,7 +62,7 @@ def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
         totals = [
             route_reward_from_snapshot(
-                weights, env.network, req.snapshot, c.edges, ideal_time=c.ideal_time, actual_time=c.actual_time, preference=preference
+                weights, env.network, req.snapshot, c.edges, ideal_time=req.ideal_time, actual_time=c.actual_time, preference=preference
             ).total
             for c in req.candidates
         ]
@@ -117,7 +121,7 @@ def run_policy_episode(
         path = policy.choose(env, req)
         decision_s = time.perf_counter() - started
         generic = route_reward_from_snapshot(
-            RewardWeights.GENERIC, env.network, req.snapshot, path.edges, ideal_time=path.ideal_time, actual_time=path.actual_time
+            RewardWeights.GENERIC, env.network, req.snapshot, path.edges, ideal_time=req.ideal_time, actual_time=path.actual_time
         )
         codes = edge_attribute_codes(env.network, req.snapshot)[path.edges]
         record = RequestRecord(
@@ -127,7 +131,7 @@ def run_policy_episode(
             vehicle_id=req.vehicle_id,
             source=req.source,
             destination=req.destination,
-            ideal_time=path.ideal_time,
+            ideal_time=req.ideal_time,
             actual_time=path.actual_time,
             length_m=path.length_m,
             reward_generic=generic.total,

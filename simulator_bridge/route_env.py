@@ -10,6 +10,15 @@ for later requests.
 Reset reuses the SUMO process: the first reset runs the period's warm-up once and saves SUMO's
 state at the reference time; every later reset loads that state, then runs a seeded random offset
 so that episodes meet different traffic.
+
+Each request plans on the live snapshot with its travel times averaged over the last signal
+cycles (``models.travel_time.TravelTimeSmoother``), as the service does; a reset therefore runs
+``smoothing_warmup_s`` of simulation, read every request interval, before the first request.
+
+The ideal time Ti of a request is the request's, not the candidate's: the least free-flow time
+(length / speed limit summed, no junction or signal time) of any allowed route from the source to
+the destination, so r_t = 1 − erf(|Ti − Ta| / Ti) compares every candidate with the same best
+case, and a longer route that merely flows freely is not mistaken for a fast one.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector
 from models.rewards import RewardBreakdown, RewardWeights, route_reward_from_snapshot
 from models.snapshot import Snapshot
+from models.travel_time import TravelTimeSmoother
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
 
@@ -48,6 +58,9 @@ class EnvConfig:
     """Each episode starts a seeded random 0..this many seconds after the period's reference time."""
     min_trip_edges: int = 3
     """Requests whose fastest path has fewer edges are redrawn: trivial trips teach nothing."""
+    smoothing_warmup_s: float = 120.0
+    """Simulated seconds run after the random offset and before the first request, so that the
+    averaged travel times have seen more than a signal cycle."""
 
 
 @dataclass
@@ -55,6 +68,8 @@ class RouteRequest:
     vehicle_id: str
     source: int
     destination: int
+    ideal_time: float
+    """Ti of the request: the least free-flow time from source to destination (module docstring)."""
     snapshot: Snapshot
     candidates: list[CandidatePath]
     observation: RouteObservation
@@ -96,6 +111,7 @@ class RouteEnv(gym.Env):
         self.features = FeatureBuilder(self.network)
         self.paths = CandidateGenerator(self.network)
         self._free_flow = Snapshot.free_flow(self.network)
+        self.travel_times = TravelTimeSmoother(self.network)
         self.action_space = gym.spaces.Discrete(config.k)
         self._rng = np.random.default_rng(seed)
         self._state_file: Path | None = None
@@ -113,6 +129,7 @@ class RouteEnv(gym.Env):
             self._rng = np.random.default_rng(seed)
         self._restore_reference_state()
         self._advance_random_offset()
+        self._warm_up_travel_times()
         self._episode += 1
         self._served = 0
         self.log = EpisodeLog()
@@ -167,9 +184,16 @@ class RouteEnv(gym.Env):
         if steps:
             self.simulation.step(float(steps))
 
+    def _warm_up_travel_times(self) -> None:
+        self.travel_times.reset()
+        interval = self.config.request_interval_s
+        for _ in range(int(self.config.smoothing_warmup_s // interval)):
+            self.simulation.step(interval)
+            self.travel_times.update(self.simulation.read_snapshot())
+
     def _next_request(self) -> RouteRequest:
-        snapshot = self.simulation.read_snapshot()
-        source, destination = self._draw_pair()
+        snapshot = self.travel_times.update(self.simulation.read_snapshot())
+        source, destination, ideal_time = self._draw_pair()
         started = time.perf_counter()
         candidates = self.paths.candidates(source, destination, snapshot, k=self.config.k)
         candidates_s = time.perf_counter() - started
@@ -177,10 +201,10 @@ class RouteEnv(gym.Env):
         observation = RouteObservation(graph=self.features.build(snapshot, source, destination), masks=masks, valid=valid)
         features_s = time.perf_counter() - started - candidates_s
         vehicle_id = f"routed.{self._episode}.{self._served}"
-        return RouteRequest(vehicle_id, source, destination, snapshot, candidates, observation, candidates_s, features_s)
+        return RouteRequest(vehicle_id, source, destination, ideal_time, snapshot, candidates, observation, candidates_s, features_s)
 
-    def _draw_pair(self) -> tuple[int, int]:
-        """A random routable (source, destination), checked on free-flow times only.
+    def _draw_pair(self) -> tuple[int, int, float]:
+        """A random routable (source, destination) and its ideal time, from free-flow times only.
 
         Checking on the live snapshot would make the drawn requests depend on earlier routing
         choices; on free flow, the same seed gives every policy the same requests.
@@ -193,7 +217,7 @@ class RouteEnv(gym.Env):
             except UnreachableError:  # cropped maps can hold one-way pockets: draw again
                 continue
             if len(fastest.edges) >= self.config.min_trip_edges:
-                return source, destination
+                return source, destination, fastest.ideal_time
         raise RuntimeError("could not draw a routable request in 100 tries; is the network connected?")
 
     def _validate_action(self, request: RouteRequest, action: int) -> CandidatePath:
@@ -207,7 +231,7 @@ class RouteEnv(gym.Env):
             self.network,
             request.snapshot,
             path.edges,
-            ideal_time=path.ideal_time,
+            ideal_time=request.ideal_time,
             actual_time=path.actual_time,
             preference=self.preference,
         )
@@ -221,7 +245,7 @@ class RouteEnv(gym.Env):
                 "source": request.source,
                 "destination": request.destination,
                 "depart": request.snapshot.sim_time,
-                "ideal_time": path.ideal_time,
+                "ideal_time": request.ideal_time,
                 "actual_time": path.actual_time,
                 "length_m": path.length_m,
                 "edges": len(path.edges),

@@ -112,6 +112,7 @@ def route_public(
             "geometry_crs": plan.geometry_crs,
             "length_m": plan.length_m,
             "ideal_time_s": plan.ideal_time,
+            "best_ideal_time_s": plan.best_ideal_time,
             "eta_s": plan.eta,
         },
         "reward": plan.reward,

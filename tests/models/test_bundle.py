@@ -29,7 +29,7 @@ from models.bundle import (
     save_bundle,
 )
 from models.errors import EdgerouteError
-from models.features import feature_spec
+from models.features import FEATURE_SPEC_VERSION, feature_spec
 from models.qnet import QNetConfig, RouteQNetwork
 
 ARCH = QNetConfig(hidden_size=8, num_layers=1, head_hidden=8)
@@ -351,7 +351,7 @@ def test_rejects_a_foreign_fingerprint() -> None:
 
 def test_rejects_a_feature_spec_mismatch() -> None:
     other_version = {**feature_spec(), "version": 99}
-    rejects(bundle_bytes(), r"feature spec version 1; this node computes 99 \(differing entries: version\)",
+    rejects(bundle_bytes(), rf"feature spec version {FEATURE_SPEC_VERSION}; this node computes 99 \(differing entries: version\)",
             expected_feature_spec=other_version)
     # Same version number, different content: the message still names what differs.
     other_threshold = {**feature_spec(), "traffic_high_occupancy": 0.5}

@@ -588,3 +588,28 @@ def test_candidates_on_the_full_lust_map(lust_network: RoadNetwork) -> None:
     # a junction twice (and stays exact, as check_candidates asserted).
     loops = [generator.candidates(int(s), int(d), snapshot, k=1)[0].junctions for s, d in banned_pairs.tolist()]
     assert any(len(set(j.tolist())) < len(j) for j in loops)
+
+
+def test_ideal_time_is_the_least_free_flow_time_of_any_route_by_hand(hand) -> None:
+    network, generator = hand
+    # A→D: AB + BD = 200/20 + 200/20 = 20 s beats AC + CD = 40 s and AB2 + BD = 50 s, whatever
+    # the live state: Ti ignores traffic and signals.
+    assert generator.ideal_time(A, D) == pytest.approx(20.0)
+    assert generator.ideal_time(E, D) == pytest.approx(10.0 + 20.0)
+    assert generator.ideal_time(A, B) == pytest.approx(10.0)
+    # A trip that must start on a given edge: from AC the best is AC + CD = 40 s.
+    assert generator.ideal_time_from_edge(AC, D) == pytest.approx(40.0)
+    assert generator.ideal_time_from_edge(EA, D) == pytest.approx(30.0)
+    assert generator.ideal_time_from_edge(CD, D) == pytest.approx(20.0)
+    # The request's Ti is what the fastest free-flow candidate's own Ti is.
+    free = Snapshot.free_flow(network)
+    assert generator.candidates(A, D, free, k=1)[0].ideal_time == pytest.approx(generator.ideal_time(A, D))
+    with pytest.raises(UnreachableError, match="no drivable path"):
+        generator.ideal_time(D, A)
+    with pytest.raises(UnreachableError):
+        generator.ideal_time(A, E)
+    with pytest.raises(RouteQueryError, match="same junction"):
+        generator.ideal_time(A, A)
+    with pytest.raises(RouteQueryError, match="out of range"):
+        generator.ideal_time_from_edge(99, D)
+    assert math.isinf(generator.ideal_time_from_edge(BD, C))

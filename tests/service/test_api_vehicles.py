@@ -129,13 +129,16 @@ def test_eta_trigger_on_a_new_snapshot_pushes_a_plan_to_streaming_vehicles(api: 
     with api.client.websocket_connect("/v1/vehicles/car-eta/stream", headers=UNBOUND) as ws:
         ws.send_text(json.dumps({"edge": first["route"]["edges"][0], "speed": 8.0, "timestamp": 1.0}))
         assert ws.receive_json()["type"] == "telemetry"
-        free = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1)
-        slow = np.asarray(free.travel_time, dtype=np.float64).copy()
-        slow[[api.network.edge_index[e] for e in first["route"]["edges"]]] *= 5.0  # a jam along the planned route
+        # A jam along the planned route that has lasted an hour, so the service's cycle-averaged
+        # travel times (models.travel_time) have caught up with it.
+        later = api.resources.live.snapshot().sim_time + 3600.0
+        free = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1, sim_time=later)
+        speed = np.asarray(free.mean_speed, dtype=np.float64).copy()
+        speed[[api.network.edge_index[e] for e in first["route"]["edges"]]] /= 5.0
         api.feed(Snapshot(seq=free.seq, sim_time=free.sim_time, wall_time=time.time(), fingerprint=free.fingerprint,
-                          occupancy=free.occupancy, vehicle_count=free.vehicle_count, mean_speed=free.mean_speed,
-                          travel_time=slow, future_usage=free.future_usage, signal_state=free.signal_state,
-                          time_to_green=free.time_to_green))  # fmt: skip
+                          occupancy=free.occupancy, vehicle_count=free.vehicle_count, mean_speed=speed,
+                          travel_time=api.network.length / speed, future_usage=free.future_usage,
+                          signal_state=free.signal_state, time_to_green=free.time_to_green))  # fmt: skip
         plan = ws.receive_json()
         assert plan["type"] == "plan" and plan["reason"] == "eta" and plan["plan_id"] == first["trip"]["plan_id"] + 1
         assert plan["route"]["route"]["edges"][0] == first["route"]["edges"][0]

@@ -295,7 +295,10 @@ def test_reward_components_follow_the_models_weights(planner: Planner, models: M
     r = generic.reward
     assert r["satisfaction"] is None
     assert r["total"] == pytest.approx(0.7 * r["time"] + 0.3 * r["flow"])
-    assert r["time"] == pytest.approx(1.0 - math.erf(abs(generic.ideal_time - generic.eta) / generic.ideal_time))
+    # Ti is the request's best free-flow time, the same for every candidate.
+    best = planner.generator.ideal_time(source, destination)
+    assert generic.best_ideal_time == pytest.approx(best) and generic.ideal_time >= best - 1e-9
+    assert r["time"] == pytest.approx(1.0 - math.erf(abs(best - generic.eta) / best))
     assert r["flow"] == pytest.approx(1.0 - float(np.clip(snapshot.occupancy, 0, 1).mean()))
     personal = planner.plan(source, destination, snapshot, models, driver=DPM_V1)
     r = personal.reward
@@ -311,7 +314,7 @@ def test_plan_to_dict_is_plain_json(planner: Planner, models: ModelSet, network:
     data = json.loads(json.dumps(plan.to_dict()))
     assert data["edges"] == plan.edges and data["geometry"][0] == list(plan.geometry[0])
     assert set(data) == {
-        "edges", "junctions", "geometry", "geometry_crs", "length_m", "ideal_time", "eta", "edge_times",
+        "edges", "junctions", "geometry", "geometry_crs", "length_m", "ideal_time", "best_ideal_time", "eta", "edge_times",
         "reward", "model", "candidates", "snapshot",
     }  # fmt: skip
 

@@ -29,16 +29,24 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
     try:
         obs, info = env.reset(seed=11)
         reference = scenario.reference_time("morning")
-        assert reference <= info["sim_time"] <= reference + SMALL.max_start_offset_s + 1
+        warmup = SMALL.smoothing_warmup_s
+        assert reference + warmup <= info["sim_time"] <= reference + SMALL.max_start_offset_s + warmup + 1
         assert obs.masks.shape == (SMALL.k, scenario.network.num_edges)
         steps, done = 0, False
         while not done:
             request = env.request
             assert request is not None
             chosen = request.candidates[-1]
+            # Ti is the request's: the least free-flow time between its junctions, which no
+            # candidate undercuts and the fastest free-flow route attains.
+            assert request.ideal_time == pytest.approx(env.paths.ideal_time(request.source, request.destination))
+            assert all(c.ideal_time >= request.ideal_time - 1e-9 for c in request.candidates)
+            # The snapshot planned on carries travel times averaged over signal cycles.
+            raw = env.simulation.read_snapshot()
+            assert request.snapshot.travel_time.tolist() != raw.travel_time.tolist()
             expected = route_reward_from_snapshot(
                 RewardWeights.GENERIC, env.network, request.snapshot, chosen.edges,
-                ideal_time=chosen.ideal_time, actual_time=chosen.actual_time,
+                ideal_time=request.ideal_time, actual_time=chosen.actual_time,
             )  # fmt: skip
             obs, reward, done, truncated, info = env.step(len(request.candidates) - 1)
             assert reward == pytest.approx(expected.total)
