@@ -25,10 +25,13 @@ import numpy as np
 import torch
 
 from models.bundle import LoadedBundle
-from models.paths import CandidatePath
+from models.errors import UnreachableError
+from models.features import FeatureBuilder, candidate_masks
+from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
 from models.qnet import QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, edge_satisfaction, route_reward_from_snapshot, time_reward
+from models.snapshot import SIGNAL_RED, Snapshot
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
 
@@ -71,11 +74,15 @@ def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | 
     return Policy(name, choose, preference=preference)
 
 
+def _qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
+    net = RouteQNetwork(QNetConfig.from_dict(bundle.manifest.architecture))
+    net.load_state_dict(bundle.state_dict)
+    return net.eval()
+
+
 def model_policy(bundle: LoadedBundle) -> Policy:
     manifest = bundle.manifest
-    net = RouteQNetwork(QNetConfig.from_dict(manifest.architecture))
-    net.load_state_dict(bundle.state_dict)
-    net.eval()
+    net = _qnet_of(bundle)
     preference = None
     if manifest.attribute_vector:
         preference = PreferenceVector(**manifest.attribute_vector, priorities=tuple(manifest.priorities))
@@ -241,6 +248,9 @@ def evaluate(
     pair = route_map(scenario, all_records, out_dir / "route_map.png")
     if pair is not None:
         report["route_map"] = pair
+    generic_bundle = next((b for b in bundles if b.manifest.kind == "generic"), None)
+    if generic_bundle is not None:
+        report["signal_route_map"] = signal_route_map(scenario, generic_bundle, out_dir / "signal_route_map.png", k=env_config.k)
     plot_time_diff_cdf(all_records, out_dir / "time_diff_cdf.png")
     report["goals"] = goal_checks(report)
     _write_json(out_dir / "report.json", report)
@@ -402,6 +412,89 @@ def route_map(scenario: Scenario, records: list[RequestRecord], path: Path, name
         "source": net.junction_ids[first.source],
         "destination": net.junction_ids[first.destination],
         **{name: [net.edge_ids[e] for e in best[name].edges] for name in names},
+    }
+
+
+SIGNAL_SCENARIOS_S = (120.0, 15.0)
+"""Seconds to green of the red light in the paper's two Fig. 3 scenarios (120 s, and under 20 s)."""
+
+
+def signal_route_map(
+    scenario: Scenario, bundle: LoadedBundle, path: Path, *, k: int = 4, tries: int = 400, seed: int = 0
+) -> dict[str, object]:
+    """The paper's Fig. 3: one request whose direct route crosses a traffic light, planned by the
+    model twice on otherwise empty roads: with the light red for another 120 s, and red for 15 s.
+
+    Seeded random requests are tried until one is found where the model leaves the direct route
+    for the long red and keeps it for the short one; the result says whether one was found.
+    """
+    net = scenario.network
+    qnet = _qnet_of(bundle)
+    generator, features = CandidateGenerator(net), FeatureBuilder(net)
+    free = Snapshot.free_flow(net)
+
+    def choose(snapshot: Snapshot, source: int, destination: int) -> CandidatePath:
+        paths = generator.candidates(source, destination, snapshot, k)
+        masks, valid = candidate_masks(paths, net.num_edges, k)
+        with torch.no_grad():
+            q = qnet(features.build(snapshot, source, destination), masks, valid)
+        return paths[int(torch.argmax(q[: len(paths)]))]
+
+    def red(edge: int, seconds: float) -> Snapshot:
+        state, to_green = free.signal_state.copy(), free.time_to_green.copy()
+        state[edge], to_green[edge] = SIGNAL_RED, seconds
+        return Snapshot(**{**{f: getattr(free, f) for f in ("seq", "sim_time", "wall_time", "fingerprint", "occupancy", "vehicle_count",
+                                                             "mean_speed", "travel_time", "future_usage")},
+                           "signal_state": state, "time_to_green": to_green})  # fmt: skip
+
+    rng = np.random.default_rng(seed)
+    found = None
+    for _ in range(tries):
+        source, destination = (int(v) for v in rng.choice(net.num_junctions, size=2, replace=False))
+        try:
+            direct = choose(free, source, destination)
+        except UnreachableError:
+            continue
+        lights = [int(e) for e in direct.edges[:-1] if net.signalised[e]]  # the last edge crosses no junction
+        if not lights:
+            continue
+        light = lights[0]
+        long_red, short_red = (choose(red(light, s), source, destination) for s in SIGNAL_SCENARIOS_S)
+        if light not in long_red.edges and light in short_red.edges:
+            found = (source, destination, light, long_red, short_red)
+            break
+    if found is None:
+        return {"found": False, "tries": tries, "note": f"no request in {tries} where the model avoids a 120 s red and keeps a 15 s one"}
+    source, destination, light, long_red, short_red = found
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.5), dpi=120)
+    for ax, route, seconds, number in zip(axes, (long_red, short_red), SIGNAL_SCENARIOS_S, (1, 2)):
+        for shape, lanes in zip(net.edge_shapes, net.lanes):
+            ax.plot(shape[:, 0], shape[:, 1], color="0.8", lw=0.6 + 0.9 * int(lanes), zorder=1)
+        for e in route.edges:
+            ax.plot(net.edge_shapes[e][:, 0], net.edge_shapes[e][:, 1], color="tab:blue", lw=3.5, zorder=2)
+        ax.plot(*net.junction_xy[int(net.edge_to[light])], "o", color="tab:red", ms=13, mfc="none", mew=2.5, zorder=4)
+        for j, marker in ((source, "o"), (destination, "s")):
+            ax.plot(*net.junction_xy[j], marker, color="black", ms=8, zorder=3)
+        ax.set_title(f"scenario {number}: red for {seconds:.0f} s more; Ta {route.actual_time:.0f} s, {route.length_m:.0f} m", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_axis_off()
+    fig.suptitle(f"{bundle.manifest.ref}, one request on empty roads: the direct route's light (red circle) red for another 120 s, or 15 s")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return {
+        "found": True,
+        "source": net.junction_ids[source],
+        "destination": net.junction_ids[destination],
+        "light_edge": net.edge_ids[light],
+        "red_120s": {"edges": long_red.edge_ids(net), "eta_s": long_red.actual_time, "length_m": long_red.length_m},
+        "red_15s": {"edges": short_red.edge_ids(net), "eta_s": short_red.actual_time, "length_m": short_red.length_m},
     }
 
 

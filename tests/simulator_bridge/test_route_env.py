@@ -137,6 +137,14 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     rows = list(csv.DictReader((tmp_path / "eval" / "requests.csv").open()))
     assert len(rows) == len(stats) * SMALL.requests_per_episode
     assert np.isfinite([float(r["realized_time"]) for r in rows if r["realized_time"]]).all()
+    # The Fig. 3 search ran on the generic model; a 3-episode model need not show the behaviour,
+    # but when it does, the 120 s red is avoided and the 15 s one is not.
+    signal = report["signal_route_map"]
+    if signal["found"]:
+        assert signal["light_edge"] not in signal["red_120s"]["edges"] and signal["light_edge"] in signal["red_15s"]["edges"]
+        assert (tmp_path / "eval" / "signal_route_map.png").stat().st_size > 5000
+    else:
+        assert signal["tries"] == 400 and "no request" in signal["note"]
 
 
 def test_a_seed_makes_a_training_run_repeatable(scenario: Scenario, tmp_path: Path) -> None:
