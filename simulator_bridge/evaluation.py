@@ -6,7 +6,12 @@ requests are drawn on free-flow times, independent of earlier choices). After th
 the simulation runs on until the routed vehicles arrive, which gives their realized travel time.
 
 Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
-how much slower than the best free-flow route each policy's route is expected to be.
+how much slower than the best free-flow route each policy's route is expected to be. The route's
+own free-flow time is kept too (``route_ideal_time``): |Ta − Ti(route)| is the delay a route meets
+(queues and red lights), the other reading of the paper's "time difference". The report gives both.
+No policy can beat the fastest path on the request-level difference (it minimises Ta, and Ti is the
+same for every route of a request, so |Ta − Ti| is least for it wherever Ta ≥ Ti), so the fastest
+path's improvement over shortest distance is the bound on that goal.
 
 Policies: shortest distance, fastest by current travel time, greedy best-of-K by immediate
 reward, the generic model, and each preference model.
@@ -106,6 +111,7 @@ class RequestRecord:
     ideal_time: float
     actual_time: float
     length_m: float
+    route_ideal_time: float
     reward_generic: float
     decision_ms: float
     satisfaction: dict[str, float] = field(default_factory=dict)
@@ -141,6 +147,7 @@ def run_policy_episode(
             ideal_time=req.ideal_time,
             actual_time=path.actual_time,
             length_m=path.length_m,
+            route_ideal_time=path.ideal_time,
             reward_generic=generic.total,
             decision_ms=(req.candidates_s + req.features_s + decision_s) * 1e3,
             edges=tuple(int(e) for e in path.edges),
@@ -169,6 +176,7 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
     for name in dict.fromkeys(r.policy for r in records):
         rs = [r for r in records if r.policy == name]
         diff = [abs(r.actual_time - r.ideal_time) for r in rs]
+        delay = [abs(r.actual_time - r.route_ideal_time) for r in rs]
         realized = [r.realized_time for r in rs if r.realized_time is not None]
         out[name] = {
             "requests": len(rs),
@@ -177,6 +185,8 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             "time_diff_mean_s": float(np.mean(diff)),
             "time_diff_median_s": _pct(diff, 50),
             "time_diff_p80_s": _pct(diff, 80),
+            "route_time_diff_mean_s": float(np.mean(delay)),
+            "route_time_diff_median_s": _pct(delay, 50),
             "eta_mean_s": float(np.mean([r.actual_time for r in rs])),
             "length_mean_m": float(np.mean([r.length_m for r in rs])),
             "decision_ms_median": _pct([r.decision_ms for r in rs], 50),
@@ -191,6 +201,7 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
     if base:
         for stats in out.values():
             stats["time_diff_improvement_vs_shortest"] = 1.0 - stats["time_diff_mean_s"] / base["time_diff_mean_s"]  # type: ignore[operator]
+            stats["route_time_diff_improvement_vs_shortest"] = 1.0 - stats["route_time_diff_mean_s"] / base["route_time_diff_mean_s"]  # type: ignore[operator]
     generic = out.get("generic")
     if generic:
         for stats in out.values():
@@ -274,12 +285,12 @@ def _write_records(path: Path, records: list[RequestRecord]) -> None:
         w = csv.writer(fh)
         w.writerow(
             ["policy", "period", "seed", "vehicle_id", "source", "destination", "ideal_time", "actual_time", "length_m",
-             "reward_generic", "decision_ms", "realized_time"] + [f"satisfaction[{p}]" for p in prefs]
+             "route_ideal_time", "reward_generic", "decision_ms", "realized_time"] + [f"satisfaction[{p}]" for p in prefs]
         )  # fmt: skip
         for r in records:
             w.writerow(
                 [r.policy, r.period, r.seed, r.vehicle_id, r.source, r.destination, f"{r.ideal_time:.2f}", f"{r.actual_time:.2f}",
-                 f"{r.length_m:.1f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
+                 f"{r.length_m:.1f}", f"{r.route_ideal_time:.2f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
                  "" if r.realized_time is None else f"{r.realized_time:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
             )  # fmt: skip
     tmp.replace(path)
@@ -303,7 +314,12 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
         shortest, generic = stats.get("shortest-distance"), stats.get("generic")
         if shortest and generic:
             gain = generic["time_diff_improvement_vs_shortest"]
-            check(period, "generic: mean |Ta-Ti| better than shortest distance", gain, f">= {TIME_DIFF_GAIN_GOAL:.0%}", gain >= TIME_DIFF_GAIN_GOAL)
+            fastest = stats.get("fastest")
+            reachable = f" (fastest path, the bound: {fastest['time_diff_improvement_vs_shortest']:.0%})" if fastest else ""
+            check(period, "generic: mean |Ta-Ti| better than shortest distance", gain, f">= {TIME_DIFF_GAIN_GOAL:.0%}{reachable}", gain >= TIME_DIFF_GAIN_GOAL)
+            gain = generic["route_time_diff_improvement_vs_shortest"]
+            check(period, "generic: mean |Ta-Ti(route)| (the route's own delay) better than shortest distance", gain,
+                  f">= {TIME_DIFF_GAIN_GOAL:.0%}", gain >= TIME_DIFF_GAIN_GOAL)
             check(period, "generic: realized travel time (s) below shortest distance's", generic["realized_time_mean_s"],
                   f"< {shortest['realized_time_mean_s']:.1f}", generic["realized_time_mean_s"] < shortest["realized_time_mean_s"])
         for name, margin in PAPER_SATISFACTION_GAIN.items():
@@ -328,15 +344,23 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
 
 def render_markdown(report: dict[str, object]) -> str:
     lines = [f"# Evaluation on `{report['scenario']}`", "", f"{report['seeds']} seeds x {report['requests_per_episode']} requests per policy and period; bundles: {', '.join(report['bundles'])}.", ""]  # type: ignore[arg-type]
+    lines += [
+        "Ti is the request's ideal time (the least free-flow time between its junctions, the reward's Ti); Ti(route) is the",
+        "chosen route's own free-flow time, so |Ta − Ti(route)| is the delay it meets. Ta is the estimate planned on;",
+        "realized is SUMO's arrival minus departure of the routed vehicle.",
+        "",
+    ]
     for period, stats in report["periods"].items():  # type: ignore[union-attr]
         prefs = sorted(next(iter(stats.values()))["satisfaction"])
         lines += [f"## {period}", ""]
-        head = "| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest | realized mean s | arrived | decision ms |"
-        lines += [head, "|" + "---|" * 8]
+        head = ("| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest | "
+                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | arrived | decision ms |")
+        lines += [head, "|" + "---|" * 10]
         for name, s in stats.items():
             lines.append(
                 f"| {name} | {s['mean_reward_generic_weights']:.3f} | {s['time_diff_median_s']:.1f} | {s['time_diff_p80_s']:.1f} | "
-                f"{s.get('time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | "
+                f"{s.get('time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['route_time_diff_median_s']:.1f} | "
+                f"{s.get('route_time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | "
                 f"{s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
             )
         if prefs:

@@ -7,9 +7,12 @@ from typing import Any
 from simulator_bridge.evaluation import goal_checks, render_markdown
 
 
-def policy(reward: float, time_gain: float, realized: float, satisfaction: dict[str, float], vs_generic: dict[str, float]) -> dict[str, Any]:
+def policy(
+    reward: float, time_gain: float, realized: float, satisfaction: dict[str, float], vs_generic: dict[str, float], route_gain: float = 0.0
+) -> dict[str, Any]:
     return {
         "mean_reward_generic_weights": reward, "time_diff_improvement_vs_shortest": time_gain, "realized_time_mean_s": realized,
+        "route_time_diff_improvement_vs_shortest": route_gain, "route_time_diff_median_s": 1.5,
         "satisfaction": satisfaction, "satisfaction_improvement_vs_generic": vs_generic,
         "time_diff_median_s": 1.0, "time_diff_p80_s": 2.0, "arrived_share": 1.0, "decision_ms_median": 1.0, "satisfied_edge_share": satisfaction,
     }  # fmt: skip
@@ -21,9 +24,11 @@ def report() -> dict[str, Any]:
         "scenario": "hand", "seeds": 1, "requests_per_episode": 1, "bundles": ["generic@1", "dpm-v1@1", "dpm-v2@1"],
         "periods": {"afternoon": {
             "shortest-distance": policy(0.60, 0.0, 150.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
+            "fastest": policy(0.84, 0.55, 138.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
             "greedy-best-of-k": policy(0.86, 0.70, 170.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
-            # 0.50 better in |Ta-Ti| (>= 0.46), realized 140 s < 150 s, reward 0.85 < greedy's 0.86
-            "generic": policy(0.85, 0.50, 140.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
+            # 0.50 better in |Ta-Ti| (>= 0.46), 0.40 in the route's own delay (< 0.46), realized
+            # 140 s < 150 s, reward 0.85 < greedy's 0.86
+            "generic": policy(0.85, 0.50, 140.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}, route_gain=0.40),
             # satisfaction 0.6 / 0.5 - 1 = +20 % >= 17 %; realized 150 / 140 - 1 = +7.1 % <= 10 %
             "dpm-v1": policy(0.80, 0.40, 150.0, {"dpm-v1": 0.6, "dpm-v2": 0.7}, {"dpm-v1": 0.20, "dpm-v2": 0.0}),
             # satisfaction +5 % < 7 %; realized 160 / 140 - 1 = +14.3 % > 10 %
@@ -38,6 +43,7 @@ def test_goal_checks_on_worked_numbers() -> None:
     checks = {c["goal"]: c for c in goal_checks(report())}
     expected = {
         "generic: mean |Ta-Ti| better than shortest distance": (0.50, True),
+        "generic: mean |Ta-Ti(route)| (the route's own delay) better than shortest distance": (0.40, False),
         "generic: realized travel time (s) below shortest distance's": (140.0, True),
         "dpm-v1: satisfaction gain over generic": (0.20, True),
         "dpm-v1: realized travel time against generic": (150.0 / 140.0 - 1.0, True),
@@ -51,10 +57,12 @@ def test_goal_checks_on_worked_numbers() -> None:
     for goal, (measured, met) in expected.items():
         assert abs(checks[goal]["measured"] - measured) < 1e-4, goal
         assert checks[goal]["met"] is met, goal
+    # The fastest path minimises Ta, so its gain is the most any policy can reach: the bound says so.
+    assert checks["generic: mean |Ta-Ti| better than shortest distance"]["bound"] == ">= 46% (fastest path, the bound: 55%)"
 
 
 def test_report_markdown_lists_the_goals_and_names_the_misses() -> None:
     text = render_markdown(report())
     assert "## Goals" in text and "mean \\|Ta-Ti\\|" in text
-    assert "5 of 9 met." in text
+    assert "5 of 10 met." in text and "\\|Ta−Ti(route)\\|" in text
     assert "afternoon dpm-v2: satisfaction gain over generic" in text.split("Not met:")[1]

@@ -177,7 +177,8 @@ def test_route_map_draws_the_two_models_routes_for_the_same_request(scenario: Sc
         p = paths[path_index]
         return RequestRecord(
             policy=policy, period="evening", seed=1, vehicle_id=f"{policy}.{index}", source=p.source, destination=p.destination,
-            ideal_time=p.ideal_time, actual_time=p.actual_time, length_m=p.length_m, reward_generic=0.5, decision_ms=1.0,
+            ideal_time=p.ideal_time, actual_time=p.actual_time, length_m=p.length_m, route_ideal_time=p.ideal_time,
+            reward_generic=0.5, decision_ms=1.0,
             edges=tuple(int(e) for e in p.edges), index=index,
         )  # fmt: skip
 
