@@ -190,3 +190,16 @@ def test_route_map_draws_the_two_models_routes_for_the_same_request(scenario: Sc
     assert pair["dpm-v2"] == [net.edge_ids[e] for e in paths[1].edges]
     assert (tmp_path / "map.png").stat().st_size > 5000
     assert route_map(scenario, records[:2], tmp_path / "none.png") is None
+
+
+def test_the_shipped_generic_model_avoids_a_long_red_and_keeps_a_short_one(scenario: Scenario, tmp_path: Path) -> None:
+    """The paper's Fig. 3 with the bundle `make run` serves (bundles/default/generic.bundle)."""
+    from simulator_bridge.evaluation import signal_route_map
+
+    shipped = Path(__file__).resolve().parents[2] / "bundles" / "default" / "generic.bundle"
+    bundle = load_bundle(shipped, expected_fingerprint=scenario.network.fingerprint)
+    signal = signal_route_map(scenario, bundle, tmp_path / "signal.png")
+    assert signal["found"], signal
+    light = signal["light_edge"]
+    assert light not in signal["red_120s"]["edges"] and light in signal["red_15s"]["edges"]
+    assert (tmp_path / "signal.png").stat().st_size > 5000
