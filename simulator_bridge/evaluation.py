@@ -13,7 +13,7 @@ No policy can beat the fastest path on the request-level difference (it minimise
 same for every route of a request, so |Ta − Ti| is least for it wherever Ta ≥ Ti), so the fastest
 path's improvement over shortest distance is the bound on that goal.
 
-Policies: shortest distance, fastest by current travel time, greedy best-of-K by immediate
+Policies: shortest distance, fastest by estimated time (Ta), greedy best-of-K by immediate
 reward, the generic model, and each preference model.
 """
 
