@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -467,9 +467,7 @@ def signal_route_map(
     def red(edge: int, seconds: float) -> Snapshot:
         state, to_green = free.signal_state.copy(), free.time_to_green.copy()
         state[edge], to_green[edge] = SIGNAL_RED, seconds
-        return Snapshot(**{**{f: getattr(free, f) for f in ("seq", "sim_time", "wall_time", "fingerprint", "occupancy", "vehicle_count",
-                                                             "mean_speed", "travel_time", "future_usage")},
-                           "signal_state": state, "time_to_green": to_green})  # fmt: skip
+        return replace(free, signal_state=state, time_to_green=to_green)
 
     rng = np.random.default_rng(seed)
     found = None
