@@ -24,6 +24,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--period", default="morning")
         p.add_argument("--eval-every", type=int, default=30)
+        p.add_argument("--gamma", type=float, default=DQNConfig.gamma, help="discount of the TD target, in [0, 1); 0 learns the one-step reward")
         p.add_argument("--id", dest="bundle_id", default=None, help="bundle id (default: generic / the model name)")
         p.add_argument("--no-progress", action="store_true")
         if kind == "preference":
@@ -60,9 +61,11 @@ def _run(args: argparse.Namespace) -> int:
     scenario = Scenario.load(args.scenario)
     if args.episodes < 1:
         raise EdgerouteError("--episodes must be at least 1")
+    if not 0 <= args.gamma < 1:
+        raise EdgerouteError(f"--gamma must be in [0, 1) (0 learns the one-step reward), got {args.gamma}")
     init = None
     # Half as many gradient steps as requests, on batches of 16: SUMO and the updates share 2 cores.
-    dqn = DQNConfig(seed=args.seed, batch_size=16, train_frequency=2)
+    dqn = DQNConfig(seed=args.seed, batch_size=16, train_frequency=2, gamma=args.gamma)
     if args.kind == "generic":
         bundle_id, pref, weights = args.bundle_id or "generic", None, RewardWeights.GENERIC
     else:
@@ -71,7 +74,7 @@ def _run(args: argparse.Namespace) -> int:
         init = load_bundle(args.init, expected_fingerprint=scenario.network.fingerprint)
         # Fine-tuning starts from a policy that already routes well: explore less, and sooner.
         dqn = DQNConfig(
-            seed=args.seed, batch_size=16, train_frequency=2,
+            seed=args.seed, batch_size=16, train_frequency=2, gamma=args.gamma,
             epsilon_start=args.epsilon_start, exploration_steps=3_000, learning_starts=300,
         )
     config = TrainConfig(
