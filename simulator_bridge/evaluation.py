@@ -32,6 +32,7 @@ import torch
 from models.bundle import LoadedBundle
 from models.errors import UnreachableError
 from models.features import FeatureBuilder, candidate_masks
+from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
 from models.qnet import QNetConfig, RouteQNetwork
@@ -384,6 +385,12 @@ def render_markdown(report: dict[str, object]) -> str:
     return "\n".join(lines)
 
 
+def _draw_roads(ax: "matplotlib.axes.Axes", net: RoadNetwork) -> None:
+    """The network in light grey, line width growing with the lanes."""
+    for shape, lanes in zip(net.edge_shapes, net.lanes):
+        ax.plot(shape[:, 0], shape[:, 1], color="0.8", lw=0.6 + 0.9 * int(lanes), solid_capstyle="round", zorder=1)
+
+
 def route_map(scenario: Scenario, records: list[RequestRecord], path: Path, names: tuple[str, str] = ("dpm-v1", "dpm-v2")) -> dict[str, object] | None:
     """The paper's Figs. 3/5: the network, and the routes two preference models choose for one pair.
 
@@ -409,8 +416,7 @@ def route_map(scenario: Scenario, records: list[RequestRecord], path: Path, name
     if best is None:
         return None
     fig, ax = plt.subplots(figsize=(7, 6), dpi=120)
-    for e, shape in enumerate(net.edge_shapes):
-        ax.plot(shape[:, 0], shape[:, 1], color="0.8", lw=0.6 + 0.9 * int(net.lanes[e]), solid_capstyle="round", zorder=1)
+    _draw_roads(ax, net)
     styles = {names[0]: ("saddlebrown", 5.0), names[1]: ("black", 2.2)}
     for name in names:
         colour, width = styles[name]
@@ -496,8 +502,7 @@ def signal_route_map(
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.5), dpi=120)
     for ax, route, seconds, number in zip(axes, (long_red, short_red), SIGNAL_SCENARIOS_S, (1, 2)):
-        for shape, lanes in zip(net.edge_shapes, net.lanes):
-            ax.plot(shape[:, 0], shape[:, 1], color="0.8", lw=0.6 + 0.9 * int(lanes), zorder=1)
+        _draw_roads(ax, net)
         for e in route.edges:
             ax.plot(net.edge_shapes[e][:, 0], net.edge_shapes[e][:, 1], color="tab:blue", lw=3.5, zorder=2)
         ax.plot(*net.junction_xy[int(net.edge_to[light])], "o", color="tab:red", ms=13, mfc="none", mew=2.5, zorder=4)
