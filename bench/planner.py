@@ -152,10 +152,12 @@ def bench_network(name: str, network: RoadNetwork, *, queries: int, k: int, seed
         "planner_setup_s": round(setup_s, 3),
         "base_pass_ms": percentiles(base_samples)["p50_ms"],
     }
-    candidates = {pair: planners["incremental"].generator.candidates(*pair, snapshot, k) for pair in pairs}
+    generator = planners["incremental"].generator
+    candidates = {pair: generator.candidates(*pair, snapshot, k) for pair in pairs}
+    ideal = {pair: generator.ideal_time(*pair) for pair in pairs}
     plan = time_interleaved({mode: (lambda s, d, p=p: p.plan(s, d, snapshot, models)) for mode, p in planners.items()}, pairs)
     score = time_interleaved(
-        {mode: (lambda s, d, p=p: p.score(model, snapshot, candidates[(s, d)])) for mode, p in planners.items()}, pairs
+        {mode: (lambda s, d, p=p: p.score(model, snapshot, candidates[(s, d)], ideal[(s, d)])) for mode, p in planners.items()}, pairs
     )
     for mode in planners:
         report[mode] = {"plan_ms": percentiles(plan[mode]), "scoring_ms": percentiles(score[mode])}
@@ -163,8 +165,8 @@ def bench_network(name: str, network: RoadNetwork, *, queries: int, k: int, seed
     # Agreement of the two modes on the benchmark's own requests.
     gaps, same_choice = [], 0
     for pair in pairs[:50]:
-        a = planners["incremental"].score(model, snapshot, candidates[pair])
-        b = planners["full"].score(model, snapshot, candidates[pair])
+        a = planners["incremental"].score(model, snapshot, candidates[pair], ideal[pair])
+        b = planners["full"].score(model, snapshot, candidates[pair], ideal[pair])
         gaps.append(float(np.max(np.abs(np.subtract(a, b)))))
         same_choice += int(np.argmax(a) == np.argmax(b))
     report["incremental_vs_full"] = {"max_abs_q_gap": float(max(gaps)), "same_choice_share": same_choice / len(gaps)}

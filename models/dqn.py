@@ -135,12 +135,15 @@ class RouteObservation:
     """What the agent sees for one route request: the graph and its K candidates.
 
     ``masks`` is (K, E) with 1 on each candidate's roads (``models.features.candidate_masks``),
-    ``valid`` (K,) bool marks the rows that hold a real candidate (the rest are padding).
+    ``valid`` (K,) bool marks the rows that hold a real candidate (the rest are padding), and
+    ``candidate_x`` (K, F_c) holds each candidate's own features (``models.features.candidate_features``);
+    None only for a network built with ``QNetConfig(candidate_features=0)``.
     """
 
     graph: GraphFeatures
     masks: torch.Tensor
     valid: torch.Tensor
+    candidate_x: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         e = self.graph.num_edges
@@ -150,6 +153,12 @@ class RouteObservation:
             raise ValueError(f"valid must be a ({self.masks.shape[0]},) bool tensor, got {tuple(self.valid.shape)} {self.valid.dtype}")
         if not bool(self.valid.any()):
             raise ValueError("observation has no valid candidate; a request needs at least one candidate path")
+        if self.candidate_x is not None and (self.candidate_x.ndim != 2 or self.candidate_x.shape[0] != self.masks.shape[0]):
+            raise ValueError(f"candidate_x must be (K, F_c) with K = {self.masks.shape[0]}, got {tuple(self.candidate_x.shape)}")
+
+    @property
+    def candidate_width(self) -> int:
+        return 0 if self.candidate_x is None else int(self.candidate_x.shape[1])
 
     @property
     def k(self) -> int:
@@ -163,6 +172,7 @@ class ObservationBatch:
     graphs: list[GraphFeatures]
     masks: torch.Tensor  # (B, K, E) float32
     valid: torch.Tensor  # (B, K) bool
+    candidate_x: torch.Tensor | None = None  # (B, K, F_c) float32, None when the observations have none
 
 
 @dataclass
@@ -183,8 +193,9 @@ class ReplayBatch:
 class _ObservationSlots:
     """Per-slot storage of the parts of an observation that vary within one network."""
 
-    def __init__(self, capacity: int, num_nodes: int, num_edges: int, edge_features: int, k: int) -> None:
+    def __init__(self, capacity: int, num_nodes: int, num_edges: int, edge_features: int, k: int, candidate_features: int) -> None:
         self.request_x = torch.zeros((capacity, num_nodes, len(REQUEST_NODE_COLUMNS)), dtype=torch.float32)
+        self.candidate_x = torch.zeros((capacity, k, candidate_features), dtype=torch.float32)
         self.edge_attr = torch.zeros((capacity, num_edges, edge_features), dtype=torch.float32)
         self.masks = torch.zeros((capacity, k, num_edges), dtype=torch.bool)  # 0/1, so bool is exact
         self.valid = torch.zeros((capacity, k), dtype=torch.bool)
@@ -194,6 +205,8 @@ class _ObservationSlots:
         self.edge_attr[slot] = obs.graph.edge_attr
         self.masks[slot] = obs.masks > 0
         self.valid[slot] = obs.valid
+        if obs.candidate_x is not None:
+            self.candidate_x[slot] = obs.candidate_x
 
     def get(self, slots: np.ndarray, static_node_x: torch.Tensor, edge_index: torch.Tensor) -> ObservationBatch:
         index = torch.from_numpy(slots)
@@ -202,11 +215,12 @@ class _ObservationSlots:
             node_x = static_node_x.clone()
             node_x[:, list(REQUEST_NODE_COLUMNS)] = self.request_x[slot]
             graphs.append(GraphFeatures(node_x=node_x, edge_index=edge_index, edge_attr=self.edge_attr[slot]))
-        return ObservationBatch(graphs=graphs, masks=self.masks[index].to(torch.float32), valid=self.valid[index])
+        candidate_x = self.candidate_x[index] if self.candidate_x.shape[2] else None
+        return ObservationBatch(graphs=graphs, masks=self.masks[index].to(torch.float32), valid=self.valid[index], candidate_x=candidate_x)
 
     @property
     def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.request_x, self.edge_attr, self.masks, self.valid))
+        return sum(t.numel() * t.element_size() for t in (self.request_x, self.edge_attr, self.masks, self.valid, self.candidate_x))
 
 
 class ReplayBuffer:
@@ -263,6 +277,11 @@ class ReplayBuffer:
             raise ValueError(f"{which} edge_attr has shape {tuple(graph.edge_attr.shape)}, expected {tuple(self._obs.edge_attr.shape[1:])}")
         if obs.k != self._obs.masks.shape[1]:
             raise ValueError(f"{which} has K={obs.k} candidates but the buffer holds K={self._obs.masks.shape[1]}")
+        if obs.candidate_width != self._obs.candidate_x.shape[2]:
+            raise ValueError(
+                f"{which} has {obs.candidate_width} candidate features but the buffer's first transition had "
+                f"{self._obs.candidate_x.shape[2]}; build every observation with the same feature spec"
+            )
         if not bool(((obs.masks == 0) | (obs.masks == 1)).all()):
             raise ValueError(f"{which} masks must hold only 0 and 1 (build them with models.features.candidate_masks)")
 
@@ -272,7 +291,7 @@ class ReplayBuffer:
             graph = obs.graph
             self._edge_index = graph.edge_index.clone()
             self._static_node_x = self._static_part(graph.node_x)
-            args = (self.capacity, graph.num_nodes, graph.num_edges, int(graph.edge_attr.shape[1]), obs.k)
+            args = (self.capacity, graph.num_nodes, graph.num_edges, int(graph.edge_attr.shape[1]), obs.k, obs.candidate_width)
             self._obs, self._next = _ObservationSlots(*args), _ObservationSlots(*args)
         assert self._next is not None
         self._check_network(obs, "observation")
@@ -351,7 +370,7 @@ class DQNAgent:
     def greedy_action(self, obs: RouteObservation) -> int:
         """The valid candidate with the highest Q-value."""
         with torch.no_grad():
-            q = self.q_network(obs.graph, obs.masks, obs.valid)
+            q = self.q_network(obs.graph, obs.masks, obs.valid, candidate_x=obs.candidate_x)
         return int(torch.argmax(q))
 
     def update(self, batch: ReplayBatch) -> dict[str, float]:
@@ -365,11 +384,12 @@ class DQNAgent:
         obs, nxt = batch.observations, batch.next_observations
         with torch.no_grad():
             # forward_batch gives -inf at padding rows, so the max runs over valid candidates only.
-            target_max = self.target_network.forward_batch(nxt.graphs, nxt.masks, nxt.valid).max(dim=1).values
+            target_max = self.target_network.forward_batch(nxt.graphs, nxt.masks, nxt.valid, candidate_x=nxt.candidate_x).max(dim=1).values
             td_target = batch.rewards + self.config.gamma * target_max * (1.0 - batch.dones)
         # No valid mask here: only the taken (valid) action's value is gathered, and leaving the
         # other entries finite keeps -inf out of the autograd graph.
-        old_val = self.q_network.forward_batch(obs.graphs, obs.masks).gather(1, batch.actions[:, None]).squeeze(1)
+        q_all = self.q_network.forward_batch(obs.graphs, obs.masks, candidate_x=obs.candidate_x)
+        old_val = q_all.gather(1, batch.actions[:, None]).squeeze(1)
         loss = F.mse_loss(old_val, td_target)
 
         self.optimizer.zero_grad()

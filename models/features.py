@@ -38,6 +38,18 @@ is_source             1 at the request's source junction
 is_destination        1 at the request's destination junction
 ====================  ===================================================================
 
+Candidate features (``candidate_x``, one row per candidate path, from ``candidate_features``):
+
+====================  ===================================================================
+time_excess           min(|Ta − Ti| / Ti, 3) / 3: the time reward's argument (Ti the request's)
+free_flow_excess      min((Ti(route) − Ti) / Ti, 3) / 3: the route's detour at free flow
+signal_wait_share     expected signal wait / Ta, 0..1
+====================  ===================================================================
+
+They are ratios of the request's own times, so they too carry no network's absolute scale. The
+message passing sees every road's travel-time *ratio* but not its seconds, so without them the
+network cannot add a path's seconds up against the request's ideal time, which is what r_t scores.
+
 The two request flags make the Q-value depend on where the driver goes. They sit on the first and
 last junction of every candidate, so they fall inside each candidate's changed neighbourhood and
 the incremental scorer's base pass (flags all zero) stays shared by all requests on one snapshot.
@@ -59,8 +71,9 @@ from models.preferences import TRAFFIC_HIGH_OCCUPANCY
 from models.snapshot import Snapshot
 from models.travel_time import TRAVEL_TIME_TIME_CONSTANT_S
 
-FEATURE_SPEC_VERSION = 2
-"""2: travel_time is the cycle-averaged value of ``models.travel_time`` (1 was SUMO's last step)."""
+FEATURE_SPEC_VERSION = 3
+"""3: adds the per-candidate features (``CANDIDATE_FEATURES``). 2: travel_time is the
+cycle-averaged value of ``models.travel_time`` (1 was SUMO's last step)."""
 
 CAR_SPACE_M = 7.5
 MAX_LANES = 3
@@ -71,6 +84,7 @@ SPEED_RATIO_MAX = 1.5
 SIGNAL_WAIT_SCALE_S = 120.0
 DEGREE_SCALE = 4.0
 DEGREE_MAX = 2.0
+CANDIDATE_RATIO_MAX = 3.0
 
 EDGE_FEATURES: tuple[tuple[str, str], ...] = (
     ("occupancy", "occupancy fraction, clipped 0..1"),
@@ -94,12 +108,19 @@ NODE_FEATURES: tuple[tuple[str, str], ...] = (
     ("is_source", "1 at the request's source junction (request-specific)"),
     ("is_destination", "1 at the request's destination junction (request-specific)"),
 )
+CANDIDATE_FEATURES: tuple[tuple[str, str], ...] = (
+    ("time_excess", "min(|Ta - Ti| / Ti, 3) / 3, Ti the request's ideal time, Ta the candidate's estimate"),
+    ("free_flow_excess", "min((Ti(route) - Ti) / Ti, 3) / 3, Ti(route) the candidate's free-flow time"),
+    ("signal_wait_share", "expected signal wait / Ta, 0..1"),
+)
 SELECTED_FEATURE = ("selected", "1 on the candidate path's edges else 0; appended by the Q-network as the last edge column")
 
 EDGE_FEATURE_NAMES: tuple[str, ...] = tuple(name for name, _ in EDGE_FEATURES)
 NODE_FEATURE_NAMES: tuple[str, ...] = tuple(name for name, _ in NODE_FEATURES)
+CANDIDATE_FEATURE_NAMES: tuple[str, ...] = tuple(name for name, _ in CANDIDATE_FEATURES)
 NUM_EDGE_FEATURES = len(EDGE_FEATURES)
 NUM_NODE_FEATURES = len(NODE_FEATURES)
+NUM_CANDIDATE_FEATURES = len(CANDIDATE_FEATURES)
 # Columns of node_x that depend on the request rather than on the snapshot.
 REQUEST_NODE_COLUMNS: tuple[int, ...] = (NODE_FEATURE_NAMES.index("is_source"), NODE_FEATURE_NAMES.index("is_destination"))
 
@@ -110,6 +131,7 @@ def feature_spec() -> dict[str, Any]:
         "version": FEATURE_SPEC_VERSION,
         "edge": [{"name": n, "normalisation": d} for n, d in EDGE_FEATURES],
         "node": [{"name": n, "normalisation": d} for n, d in NODE_FEATURES],
+        "candidate": [{"name": n, "normalisation": d} for n, d in CANDIDATE_FEATURES],
         "selected": {"name": SELECTED_FEATURE[0], "normalisation": SELECTED_FEATURE[1]},
         "request_node_features": [NODE_FEATURE_NAMES[i] for i in REQUEST_NODE_COLUMNS],
         "traffic_high_occupancy": TRAFFIC_HIGH_OCCUPANCY,
@@ -249,3 +271,34 @@ def candidate_masks(candidates: Sequence[Any], num_edges: int, k: int) -> tuple[
         masks[row, torch.from_numpy(edges)] = 1.0
         valid[row] = True
     return masks, valid
+
+
+def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int) -> torch.Tensor:
+    """(k, NUM_CANDIDATE_FEATURES) float32 features of up to ``k`` candidates of one request.
+
+    Each candidate is a ``CandidatePath`` (``actual_time``, ``ideal_time``, ``signal_wait``);
+    ``ideal_time`` is the request's Ti (``CandidateGenerator.ideal_time``), the same the reward
+    uses. Padding rows (fewer than ``k`` candidates) are zero, as in ``candidate_masks``.
+    """
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    if len(candidates) > k:
+        raise ValueError(f"got {len(candidates)} candidate paths but the model scores at most k={k}; pass the first {k}")
+    if not (math.isfinite(ideal_time) and ideal_time > 0):
+        raise ValueError(
+            f"the request's ideal time must be a positive number of seconds, got {ideal_time!r}; "
+            "take it from CandidateGenerator.ideal_time(source, destination)"
+        )
+    out = torch.zeros((k, NUM_CANDIDATE_FEATURES), dtype=torch.float32)
+    for row, path in enumerate(candidates):
+        actual, route_ideal, wait = float(path.actual_time), float(path.ideal_time), float(path.signal_wait)
+        # Ta may be +inf behind a standing queue of unsmoothed travel times; the ratios then clip to their top.
+        if not (actual > 0 and math.isfinite(route_ideal) and math.isfinite(wait)):
+            raise ValueError(
+                f"candidate {row} has times Ta={actual!r}, Ti(route)={route_ideal!r}, wait={wait!r}; "
+                "Ta must be positive and the others finite (build candidates with CandidateGenerator)"
+            )
+        out[row, 0] = min(abs(actual - ideal_time) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
+        out[row, 1] = min(max(route_ideal - ideal_time, 0.0) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
+        out[row, 2] = min(max(wait / actual, 0.0), 1.0)
+    return out

@@ -10,7 +10,9 @@ Architecture, for a graph of N junctions and E roads and K candidates:
 3. Readout per candidate: the mean of h_L over all junctions, and the mean and scaled sum over the
    candidate's roads of ``ReLU(Linear([h_L[u], h_L[v], edge_attr]))`` (the sum carries additive
    quantities such as total travel time; the mean carries the typical road).
-4. An MLP maps the concatenated readout to the Q-value.
+4. An MLP maps the concatenated readout, with the candidate's own features (``candidate_x``: its
+   time excess over the request's ideal time and the like, ``models.features.CANDIDATE_FEATURES``),
+   to the Q-value.
 
 ``forward`` scores the K candidates as one batch of K graph copies that differ only in the
 ``selected`` column. ``score_incremental`` gives the same numbers by recomputing only what a
@@ -30,9 +32,11 @@ from torch import nn
 from torch_geometric.nn import GINEConv
 
 from models.features import (
+    CANDIDATE_FEATURE_NAMES,
     EDGE_FEATURE_NAMES,
     FEATURE_SPEC_VERSION,
     NODE_FEATURE_NAMES,
+    NUM_CANDIDATE_FEATURES,
     NUM_EDGE_FEATURES,
     NUM_NODE_FEATURES,
     REQUEST_NODE_COLUMNS,
@@ -48,6 +52,8 @@ class QNetConfig:
     """Width of ``GraphFeatures.node_x`` (``models.features.NODE_FEATURES``)."""
     edge_features: int = NUM_EDGE_FEATURES
     """Width of ``GraphFeatures.edge_attr`` without the selected indicator (``EDGE_FEATURES``)."""
+    candidate_features: int = NUM_CANDIDATE_FEATURES
+    """Width of the per-candidate ``candidate_x`` the head reads (``CANDIDATE_FEATURES``); 0 for none."""
     hidden_size: int = 64
     """Width of node embeddings and of the path-edge embedding."""
     num_layers: int = 3
@@ -64,6 +70,9 @@ class QNetConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"QNetConfig.{name} must be a positive integer, got {value!r}")
+        value = self.candidate_features
+        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+            raise ValueError(f"QNetConfig.candidate_features must be a non-negative integer, got {value!r}")
         if not (isinstance(self.path_sum_scale, (int, float)) and self.path_sum_scale > 0):
             raise ValueError(f"QNetConfig.path_sum_scale must be positive, got {self.path_sum_scale!r}")
 
@@ -103,7 +112,8 @@ class RouteQNetwork(nn.Module):
     Shapes:
         - **input:** ``graph.node_x`` :math:`(N, F_n)`, ``graph.edge_index`` :math:`(2, E)`,
           ``graph.edge_attr`` :math:`(E, F_e)`, ``masks`` :math:`(K, E)` (1 on a candidate's roads),
-          ``valid`` :math:`(K,)` bool *(optional)*
+          ``valid`` :math:`(K,)` bool *(optional)*, ``candidate_x`` :math:`(K, F_c)`
+          (``models.features.candidate_features``; required when ``config.candidate_features > 0``)
         - **output:** Q-values :math:`(K,)`; ``-inf`` where ``valid`` is False
     """
 
@@ -122,9 +132,26 @@ class RouteQNetwork(nn.Module):
             for _ in range(config.num_layers)
         )
         self.path_encoder = nn.Linear(2 * hidden + config.edge_features, hidden)
-        self.head = nn.Sequential(nn.Linear(3 * hidden, config.head_hidden), nn.ReLU(), nn.Linear(config.head_hidden, 1))
+        self.head = nn.Sequential(nn.Linear(3 * hidden + config.candidate_features, config.head_hidden), nn.ReLU(), nn.Linear(config.head_hidden, 1))
 
     # ---- input checks --------------------------------------------------------------------
+
+    def _check_candidate_x(self, candidate_x: torch.Tensor | None, k: int) -> torch.Tensor:
+        """``candidate_x`` checked against the architecture; an empty (k, 0) tensor when it reads none."""
+        width = self.config.candidate_features
+        if candidate_x is None:
+            if width:
+                raise ValueError(
+                    f"this network reads {width} candidate features ({', '.join(CANDIDATE_FEATURE_NAMES)}) but no "
+                    "candidate_x was given; build it with models.features.candidate_features(paths, ideal_time, k)"
+                )
+            return torch.zeros((k, 0))
+        if candidate_x.ndim != 2 or tuple(candidate_x.shape) != (k, width):
+            raise ValueError(
+                f"candidate_x has shape {tuple(candidate_x.shape)} but this network expects (K, F_c) = ({k}, {width}); "
+                "build it with models.features.candidate_features for the same K as the masks"
+            )
+        return candidate_x
 
     def _check(self, graph: GraphFeatures, masks: torch.Tensor) -> None:
         cfg = self.config
@@ -174,6 +201,7 @@ class RouteQNetwork(nn.Module):
         h_v: torch.Tensor,
         path_attr: torch.Tensor,
         k: int,
+        candidate_x: torch.Tensor,
     ) -> torch.Tensor:
         """Q-values from per-candidate node sums (float64) and the embeddings at path roads.
 
@@ -187,7 +215,15 @@ class RouteQNetwork(nn.Module):
         path_sum = path_sum.index_add(0, path_k, path_emb.double())
         count = torch.bincount(path_k, minlength=k).clamp(min=1).to(torch.float64)
         path_mean = path_sum / count[:, None]
-        readout = torch.cat([graph_mean, path_mean.to(graph_mean.dtype), (path_sum / self.config.path_sum_scale).to(graph_mean.dtype)], 1)
+        readout = torch.cat(
+            [
+                graph_mean,
+                path_mean.to(graph_mean.dtype),
+                (path_sum / self.config.path_sum_scale).to(graph_mean.dtype),
+                candidate_x.to(graph_mean.dtype),
+            ],
+            1,
+        )
         return self.head(readout).squeeze(1)
 
     @staticmethod
@@ -200,10 +236,18 @@ class RouteQNetwork(nn.Module):
 
     # ---- full batched pass ---------------------------------------------------------------
 
-    def forward(self, graph: GraphFeatures, masks: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        graph: GraphFeatures,
+        masks: torch.Tensor,
+        valid: torch.Tensor | None = None,
+        *,
+        candidate_x: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Q-values of all K candidates in one batched pass over K graph copies."""
         self._check(graph, masks)
         n, e, k = graph.num_nodes, graph.num_edges, masks.shape[0]
+        candidate_x = self._check_candidate_x(candidate_x, k)
         src, dst, road, attr = self._arcs(graph)
         offsets = (torch.arange(k, device=src.device) * n)[:, None]
         batch_index = torch.stack([(src[None, :] + offsets).reshape(-1), (dst[None, :] + offsets).reshape(-1)])
@@ -219,7 +263,7 @@ class RouteQNetwork(nn.Module):
         path_k, path_e = torch.nonzero(masks > 0, as_tuple=True)
         h_u = h[path_k * n + graph.edge_index[0, path_e]]
         h_v = h[path_k * n + graph.edge_index[1, path_e]]
-        q = self._readout(node_sum, n, path_k, h_u, h_v, graph.edge_attr[path_e], k)
+        q = self._readout(node_sum, n, path_k, h_u, h_v, graph.edge_attr[path_e], k, candidate_x)
         return self._mask_invalid(q, valid)
 
     def forward_batch(
@@ -227,8 +271,11 @@ class RouteQNetwork(nn.Module):
         graphs: Sequence[GraphFeatures],
         masks: torch.Tensor,
         valid: torch.Tensor | None = None,
+        *,
+        candidate_x: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Q-values of B requests at once: (B, K), row b equal to ``forward(graphs[b], masks[b], valid[b])``.
+        """Q-values of B requests at once: (B, K), row b equal to
+        ``forward(graphs[b], masks[b], valid[b], candidate_x=candidate_x[b])``.
 
         The B·K graph copies become one disjoint graph (each copy's junction ids shifted by the
         junctions before it, as torch_geometric's ``Batch`` does), so replay batches of the DQN
@@ -244,6 +291,9 @@ class RouteQNetwork(nn.Module):
                 raise ValueError(f"graph {index} of the batch: {exc}") from None
         if valid is not None and tuple(valid.shape) != (b, k):
             raise ValueError(f"valid must be (B, K) = ({b}, {k}) bool, got {tuple(valid.shape)}")
+        if candidate_x is not None and (candidate_x.ndim != 3 or candidate_x.shape[0] != b):
+            raise ValueError(f"candidate_x must be (B, K, F_c) with B = {b}, got {tuple(candidate_x.shape)}")
+        flat_candidate_x = self._check_candidate_x(None if candidate_x is None else candidate_x.reshape(b * k, -1), b * k)
         device = masks.device
         sizes = torch.tensor([g.num_nodes for g in graphs], dtype=torch.long, device=device)
         # First junction id of every copy (b, k): copies are laid out graph by graph, then candidate by candidate.
@@ -275,7 +325,14 @@ class RouteQNetwork(nn.Module):
         h_u = h[start + edge_index[path_b, 0, path_e]]
         h_v = h[start + edge_index[path_b, 1, path_e]]
         q = self._readout(
-            node_sum, copy_sizes.to(torch.float64)[:, None], path_b * k + path_c, h_u, h_v, edge_attr[path_b, path_e], b * k
+            node_sum,
+            copy_sizes.to(torch.float64)[:, None],
+            path_b * k + path_c,
+            h_u,
+            h_v,
+            edge_attr[path_b, path_e],
+            b * k,
+            flat_candidate_x,
         ).view(b, k)
         if valid is None:
             return q
@@ -315,9 +372,12 @@ class RouteQNetwork(nn.Module):
         masks: torch.Tensor,
         base: BasePass | None = None,
         valid: torch.Tensor | None = None,
+        *,
+        candidate_x: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The same Q-values as ``forward``, recomputing only each candidate's L-hop neighbourhood."""
         self._check(graph, masks)
+        candidate_x = self._check_candidate_x(candidate_x, masks.shape[0])
         if base is None:
             base = self.base_pass(graph)
         else:
@@ -379,7 +439,7 @@ class RouteQNetwork(nn.Module):
         lookup[changed_ids] = torch.arange(changed_ids.numel(), device=device)
         h_u = changed_h[lookup[path_k * n + ei[0, path_e]]]
         h_v = changed_h[lookup[path_k * n + ei[1, path_e]]]
-        q = self._readout(node_sum, n, path_k, h_u, h_v, graph.edge_attr[path_e], k)
+        q = self._readout(node_sum, n, path_k, h_u, h_v, graph.edge_attr[path_e], k, candidate_x)
         return self._mask_invalid(q, valid)
 
     @staticmethod

@@ -56,7 +56,15 @@ from scipy.sparse.csgraph import dijkstra
 
 from models.bundle import BundleError, BundleManifest, LoadedBundle
 from models.errors import NoActiveModelError, RouteQueryError, UnreachableError
-from models.features import NUM_EDGE_FEATURES, NUM_NODE_FEATURES, FeatureBuilder, GraphFeatures, candidate_masks
+from models.features import (
+    NUM_CANDIDATE_FEATURES,
+    NUM_EDGE_FEATURES,
+    NUM_NODE_FEATURES,
+    FeatureBuilder,
+    GraphFeatures,
+    candidate_features,
+    candidate_masks,
+)
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, shared_length_fraction, signal_wait
 from models.preferences import PreferenceError, PreferenceVector, most_similar, preference_similarity
@@ -338,22 +346,24 @@ class Planner:
         else:
             paths = self.candidates_from_edge(start_edge, destination, snapshot, k, source=source)
             ideal_time = self.generator.ideal_time_from_edge(start_edge, destination)
-        q_values = self.score(model, snapshot, paths)
+        q_values = self.score(model, snapshot, paths, ideal_time)
         chosen = int(np.argmax(q_values))
         return self._plan_answer(paths, q_values, chosen, ideal_time, snapshot, model, similarity, driver, stale)
 
-    def score(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath]) -> list[float]:
-        """Q-values of candidate paths that share one source and destination (``plan``'s scoring)."""
+    def score(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float) -> list[float]:
+        """Q-values of candidate paths that share one source and destination (``plan``'s scoring);
+        ``ideal_time`` is the request's Ti (``CandidateGenerator.ideal_time``)."""
         masks, _ = candidate_masks(paths, self.network.num_edges, len(paths))
+        candidate_x = candidate_features(paths, ideal_time, len(paths))
         node_x = torch.from_numpy(self.features.node_features(paths[0].source, paths[0].destination))
         with torch.inference_mode():
             if not self.incremental:
                 edge_attr = torch.from_numpy(self.features.edge_features(snapshot))
                 graph = GraphFeatures(node_x=node_x, edge_index=self.features.edge_index, edge_attr=edge_attr)
-                return model.qnet(graph, masks).tolist()
+                return model.qnet(graph, masks, candidate_x=candidate_x).tolist()
             edge_attr, base = self._base(model, snapshot, paths[0])
             graph = GraphFeatures(node_x=node_x, edge_index=self.features.edge_index, edge_attr=edge_attr)
-            return model.qnet.score_incremental(graph, masks, base).tolist()
+            return model.qnet.score_incremental(graph, masks, base, candidate_x=candidate_x).tolist()
 
     def plan_from_edge(
         self,
@@ -436,9 +446,10 @@ class Planner:
                     edge_attr=edge_attr,
                 )
                 masks, valid = candidate_masks(paths, net.num_edges, len(paths))
+                candidate_x = candidate_features(paths, self.generator.ideal_time(source, destination), len(paths))
                 with torch.inference_mode():
-                    full = model.qnet(graph, masks, valid)
-                    incremental = model.qnet.score_incremental(graph, masks, valid=valid)
+                    full = model.qnet(graph, masks, valid, candidate_x=candidate_x)
+                    incremental = model.qnet.score_incremental(graph, masks, valid=valid, candidate_x=candidate_x)
                 if full.shape != (len(paths),) or incremental.shape != (len(paths),):
                     raise BundleError(f"{prefix}: Q-values have shape {tuple(full.shape)}, expected ({len(paths)},)")
                 if not (bool(torch.isfinite(full).all()) and bool(torch.isfinite(incremental).all())):
@@ -454,8 +465,9 @@ class Planner:
         except (ValueError, RuntimeError, IndexError) as exc:
             config = model.qnet.config
             raise BundleError(
-                f"{prefix}: {exc} (the model takes {config.node_features} node and {config.edge_features} edge features; "
-                f"this node computes {NUM_NODE_FEATURES} and {NUM_EDGE_FEATURES})"
+                f"{prefix}: {exc} (the model takes {config.node_features} node, {config.edge_features} edge and "
+                f"{config.candidate_features} candidate features; this node computes {NUM_NODE_FEATURES}, "
+                f"{NUM_EDGE_FEATURES} and {NUM_CANDIDATE_FEATURES})"
             ) from None
         raise BundleError(f"{prefix}: found {checked} routable junction pairs in {SMOKE_TEST_MAX_TRIES} draws; the network is too fragmented to test on")
 

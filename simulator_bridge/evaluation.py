@@ -31,7 +31,7 @@ import torch
 
 from models.bundle import LoadedBundle
 from models.errors import UnreachableError
-from models.features import FeatureBuilder, candidate_masks
+from models.features import FeatureBuilder, candidate_features, candidate_masks
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
@@ -95,7 +95,7 @@ def model_policy(bundle: LoadedBundle) -> Policy:
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
         with torch.no_grad():
-            q = net(req.observation.graph, req.observation.masks, req.observation.valid)
+            q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=req.observation.candidate_x)
         return req.candidates[int(torch.argmax(q))]
 
     return Policy(manifest.id, choose, preference=preference, bundle=manifest.ref)
@@ -117,6 +117,7 @@ class RequestRecord:
     decision_ms: float
     satisfaction: dict[str, float] = field(default_factory=dict)
     satisfied_share: dict[str, float] = field(default_factory=dict)
+    reward_preference: dict[str, float] = field(default_factory=dict)  # total reward under ω_pref and each preference
     realized_time: float | None = None
     edges: tuple[int, ...] = ()
     index: int = 0  # position of the request in its episode: the same request for every policy
@@ -158,6 +159,10 @@ def run_policy_episode(
             s_e = edge_satisfaction(pref, codes)
             record.satisfaction[name] = float(s_e.mean())
             record.satisfied_share[name] = float((s_e > 0.5).mean())
+            weights = RewardWeights.PREFERENCE
+            record.reward_preference[name] = (
+                weights.satisfaction * record.satisfaction[name] + weights.time * generic.time + weights.flow * generic.flow
+            )
         records.append(record)
         _, _, done, _, _ = env.step_path(path)
     env.drain(DRAIN_LIMIT_S)
@@ -197,6 +202,7 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             "arrived_share": len(realized) / len(rs),
             "satisfaction": {p: float(np.mean([r.satisfaction[p] for r in rs])) for p in preferences},
             "satisfied_edge_share": {p: float(np.mean([r.satisfied_share[p] for r in rs])) for p in preferences},
+            "mean_reward_preference_weights": {p: float(np.mean([r.reward_preference[p] for r in rs])) for p in preferences},
         }
     base = out.get("shortest-distance")
     if base:
@@ -287,12 +293,14 @@ def _write_records(path: Path, records: list[RequestRecord]) -> None:
         w.writerow(
             ["policy", "period", "seed", "vehicle_id", "source", "destination", "ideal_time", "actual_time", "length_m",
              "route_ideal_time", "reward_generic", "decision_ms", "realized_time"] + [f"satisfaction[{p}]" for p in prefs]
+            + [f"reward[{p}]" for p in prefs]
         )  # fmt: skip
         for r in records:
             w.writerow(
                 [r.policy, r.period, r.seed, r.vehicle_id, r.source, r.destination, f"{r.ideal_time:.2f}", f"{r.actual_time:.2f}",
                  f"{r.length_m:.1f}", f"{r.route_ideal_time:.2f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
                  "" if r.realized_time is None else f"{r.realized_time:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
+                + [f"{r.reward_preference[p]:.4f}" for p in prefs]
             )  # fmt: skip
     tmp.replace(path)
 
@@ -338,8 +346,9 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
         for name in PAPER_SATISFACTION_GAIN:
             model, greedy_pref = stats.get(name), stats.get(f"greedy-best-of-k[{name}]")
             if model and greedy_pref:
-                check(period, f"{name}: satisfaction at least greedy best-of-K's under its weights", model["satisfaction"][name],
-                      f">= {greedy_pref['satisfaction'][name]:.3f}", model["satisfaction"][name] >= greedy_pref["satisfaction"][name])
+                mine, greedy_reward = model["mean_reward_preference_weights"][name], greedy_pref["mean_reward_preference_weights"][name]
+                check(period, f"{name}: mean reward (its weights) at least greedy best-of-K's under them", mine,
+                      f">= {greedy_reward:.3f}", mine >= greedy_reward)
     return checks
 
 
@@ -365,13 +374,14 @@ def render_markdown(report: dict[str, object]) -> str:
                 f"{s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
             )
         if prefs:
-            lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic [{p}]" for p in prefs) + " |"]
-            lines += ["|---|" + "---|---|---|" * len(prefs)]
+            lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic [{p}] | reward [{p}]" for p in prefs) + " |"]
+            lines += ["|---|" + "---|---|---|---|" * len(prefs)]
             for name, s in stats.items():
                 cells = []
                 for p in prefs:
                     imp = s.get("satisfaction_improvement_vs_generic", {}).get(p, float("nan"))
-                    cells.append(f"{s['satisfaction'][p]:.3f} | {s['satisfied_edge_share'][p]:.1%} | {imp:+.1%}")
+                    reward = s.get("mean_reward_preference_weights", {}).get(p, float("nan"))
+                    cells.append(f"{s['satisfaction'][p]:.3f} | {s['satisfied_edge_share'][p]:.1%} | {imp:+.1%} | {reward:.3f}")
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     checks = report.get("goals") or goal_checks(report)
@@ -466,8 +476,9 @@ def signal_route_map(
     def choose(snapshot: Snapshot, source: int, destination: int) -> CandidatePath:
         paths = generator.candidates(source, destination, snapshot, k)
         masks, valid = candidate_masks(paths, net.num_edges, k)
+        candidate_x = candidate_features(paths, generator.ideal_time(source, destination), k)
         with torch.no_grad():
-            q = qnet(features.build(snapshot, source, destination), masks, valid)
+            q = qnet(features.build(snapshot, source, destination), masks, valid, candidate_x=candidate_x)
         return paths[int(torch.argmax(q[: len(paths)]))]
 
     def red(edge: int, seconds: float) -> Snapshot:

@@ -34,7 +34,7 @@ import numpy as np
 
 from models.dqn import RouteObservation
 from models.errors import UnreachableError
-from models.features import FeatureBuilder, candidate_masks
+from models.features import FeatureBuilder, candidate_features, candidate_masks
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector
 from models.rewards import RewardBreakdown, RewardWeights, route_reward_from_snapshot
@@ -198,7 +198,12 @@ class RouteEnv(gym.Env):
         candidates = self.paths.candidates(source, destination, snapshot, k=self.config.k)
         candidates_s = time.perf_counter() - started
         masks, valid = candidate_masks(candidates, self.network.num_edges, self.config.k)
-        observation = RouteObservation(graph=self.features.build(snapshot, source, destination), masks=masks, valid=valid)
+        observation = RouteObservation(
+            graph=self.features.build(snapshot, source, destination),
+            masks=masks,
+            valid=valid,
+            candidate_x=candidate_features(candidates, ideal_time, self.config.k),
+        )
         features_s = time.perf_counter() - started - candidates_s
         vehicle_id = f"routed.{self._episode}.{self._served}"
         return RouteRequest(vehicle_id, source, destination, ideal_time, snapshot, candidates, observation, candidates_s, features_s)

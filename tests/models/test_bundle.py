@@ -384,11 +384,11 @@ def test_every_bundle_error_is_a_user_facing_error() -> None:
 
 
 def test_weights_whose_header_length_starts_with_0x80_are_not_taken_for_pickle(tmp_path: Path) -> None:
-    # hidden 16 / 2 layers gives a safetensors header of 1,664 bytes: its first byte is 0x80.
+    # hidden 32 / 1 layer gives a safetensors header whose length has 0x80 as its first byte.
     from models.qnet import QNetConfig, RouteQNetwork
     from safetensors.torch import save
 
-    config = QNetConfig(hidden_size=16, head_hidden=16, num_layers=2)
+    config = QNetConfig(hidden_size=32, head_hidden=32, num_layers=1)
     model = RouteQNetwork(config)
     raw = save({k: v.contiguous() for k, v in model.state_dict().items()})
     assert raw[:1] == b"\x80" and raw[8:9] == b"{"

@@ -11,6 +11,7 @@ import torch
 from models.dqn import DQNAgent, DQNConfig, ReplayBatch, ReplayBuffer, RouteObservation, linear_schedule
 from models.features import (
     EDGE_FEATURE_NAMES,
+    NUM_CANDIDATE_FEATURES,
     NUM_EDGE_FEATURES,
     NUM_NODE_FEATURES,
     REQUEST_NODE_COLUMNS,
@@ -87,7 +88,9 @@ def bandit_observation(builder: FeatureBuilder, rng: np.random.Generator, num_va
     source, destination = (int(v) for v in rng.choice(network.num_junctions, 2, replace=False))
     graph = builder.build(snapshot, source, destination)
     masks, valid = candidate_masks(list(roads), network.num_edges, K)
-    return RouteObservation(graph=graph, masks=masks, valid=valid), marked_candidate
+    # The same candidate features for every real candidate: the answer is only in the road features.
+    candidate_x = torch.where(valid[:, None], 0.5, 0.0).expand(K, NUM_CANDIDATE_FEATURES).contiguous()
+    return RouteObservation(graph=graph, masks=masks, valid=valid, candidate_x=candidate_x), marked_candidate
 
 
 def random_graph(gen: torch.Generator, num_nodes: int, num_edges: int) -> GraphFeatures:
@@ -123,6 +126,7 @@ def test_forward_batch_equals_per_item_forward() -> None:
     net = RouteQNetwork()
     gen = torch.Generator().manual_seed(5)
     graphs, masks, valid = [], [], []
+    cx = torch.rand((6, K, NUM_CANDIDATE_FEATURES), generator=gen)
     for b in range(6):
         num_nodes = 9 + 2 * b  # graphs of different sizes must not leak into each other
         graphs.append(random_graph(gen, num_nodes, 25))
@@ -131,15 +135,15 @@ def test_forward_batch_equals_per_item_forward() -> None:
         m[~v] = 0.0  # padding rows are all-zero, as candidate_masks writes them
         masks.append(m)
         valid.append(v)
-    batched = net.forward_batch(graphs, torch.stack(masks), torch.stack(valid))
-    one_by_one = torch.stack([net(g, m, v) for g, m, v in zip(graphs, masks, valid)])
+    batched = net.forward_batch(graphs, torch.stack(masks), torch.stack(valid), candidate_x=cx)
+    one_by_one = torch.stack([net(g, m, v, candidate_x=c) for g, m, v, c in zip(graphs, masks, valid, cx)])
     assert batched.shape == (6, K)
     assert torch.equal(torch.isinf(batched), ~torch.stack(valid))
     finite = torch.stack(valid)
     assert torch.allclose(batched[finite], one_by_one[finite], atol=1e-5, rtol=0)
     # Without a valid mask every row is scored, padding included.
-    unmasked = net.forward_batch(graphs, torch.stack(masks))
-    assert torch.allclose(unmasked, torch.stack([net(g, m) for g, m in zip(graphs, masks)]), atol=1e-5, rtol=0)
+    unmasked = net.forward_batch(graphs, torch.stack(masks), candidate_x=cx)
+    assert torch.allclose(unmasked, torch.stack([net(g, m, candidate_x=c) for g, m, c in zip(graphs, masks, cx)]), atol=1e-5, rtol=0)
 
 
 def test_forward_batch_on_feature_builder_graphs(builder: FeatureBuilder) -> None:
@@ -148,9 +152,10 @@ def test_forward_batch_on_feature_builder_graphs(builder: FeatureBuilder) -> Non
     rng = np.random.default_rng(0)
     observations = [bandit_observation(builder, rng, num_valid=3)[0] for _ in range(5)]
     batched = net.forward_batch([o.graph for o in observations], torch.stack([o.masks for o in observations]),
-                                torch.stack([o.valid for o in observations]))
+                                torch.stack([o.valid for o in observations]),
+                                candidate_x=torch.stack([o.candidate_x for o in observations]))
     for row, obs in zip(batched, observations):
-        single = net(obs.graph, obs.masks, obs.valid)
+        single = net(obs.graph, obs.masks, obs.valid, candidate_x=obs.candidate_x)
         assert torch.allclose(row[obs.valid], single[obs.valid], atol=1e-5, rtol=0)
         assert bool(torch.isinf(row[~obs.valid]).all())
 
@@ -219,7 +224,7 @@ def test_epsilon_greedy_never_picks_an_invalid_candidate(builder: FeatureBuilder
     obs, _ = bandit_observation(builder, rng, num_valid=2)  # rows 2 and 3 are padding
     favour_padding_rows(agent.q_network)  # if the padding rows were looked at, greedy would pick them
     with torch.no_grad():
-        unmasked = agent.q_network(obs.graph, obs.masks)
+        unmasked = agent.q_network(obs.graph, obs.masks, candidate_x=obs.candidate_x)
     assert float(unmasked[2:].min()) > float(unmasked[:2].max())
     chosen = {agent.act(obs, epsilon, rng) for epsilon in (0.0, 0.5, 1.0) for _ in range(200)}
     assert chosen <= {0, 1}
@@ -253,7 +258,7 @@ def test_td_target_by_hand_with_stubbed_target_values(builder: FeatureBuilder, m
     agent = DQNAgent(DQNConfig(gamma=0.5, seed=0), SMALL_NET)
     raw_next_q = torch.tensor([[0.2, 0.8, 0.4, 5.0]])  # the padding row holds the largest raw value
 
-    def stub(graphs, masks, valid=None):  # the forward_batch contract: -inf at padding rows
+    def stub(graphs, masks, valid=None, candidate_x=None):  # the forward_batch contract: -inf at padding rows
         return raw_next_q.masked_fill(~valid, float("-inf"))
 
     monkeypatch.setattr(agent.target_network, "forward_batch", stub)
@@ -271,7 +276,7 @@ def test_td_target_uses_the_real_target_network_over_valid_candidates(builder: F
     agent = DQNAgent(DQNConfig(gamma=0.3, seed=1), SMALL_NET)
     favour_padding_rows(agent.target_network)
     with torch.no_grad():
-        next_q = agent.target_network(next_obs.graph, next_obs.masks)
+        next_q = agent.target_network(next_obs.graph, next_obs.masks, candidate_x=next_obs.candidate_x)
         assert float(next_q[2:].min()) > float(next_q[:2].max())
         expected = 0.7 + 0.3 * float(next_q[:2].max())
     info = agent.update(_one_transition_batch(obs, 0, 0.7, next_obs, False))
@@ -285,7 +290,7 @@ def test_update_loss_is_squared_td_error(builder: FeatureBuilder) -> None:
     obs, _ = bandit_observation(builder, rng)
     agent = DQNAgent(DQNConfig(gamma=0.0, seed=2), SMALL_NET)
     with torch.no_grad():
-        q_before = float(agent.q_network(obs.graph, obs.masks)[2])
+        q_before = float(agent.q_network(obs.graph, obs.masks, candidate_x=obs.candidate_x)[2])
     info = agent.update(_one_transition_batch(obs, 2, 1.0, obs, True))
     assert info["q_mean"] == pytest.approx(q_before, abs=1e-6)
     assert info["loss"] == pytest.approx((1.0 - q_before) ** 2, abs=1e-6)
@@ -333,12 +338,14 @@ def test_replay_buffer_round_trips_a_transition(builder: FeatureBuilder) -> None
         assert torch.equal(got.graphs[0].edge_index, want.graph.edge_index)
         assert torch.equal(got.masks[0], want.masks)
         assert torch.equal(got.valid[0], want.valid)
+        assert got.candidate_x is not None and torch.equal(got.candidate_x[0], want.candidate_x)
     assert batch.actions.tolist() == [2, 2, 2]
     assert batch.rewards.tolist() == [0.75] * 3
     assert batch.dones.tolist() == [0.0] * 3
     # Per slot: 2 observations x (16 nodes x 2 request flags x 4 B + 48 roads x 12 x 4 B + 4 x 48 masks
-    # + 4 valid), plus action 8 B + reward 4 B + done 4 B = 2 x (128 + 2304 + 192 + 4) + 16 = 5272 B.
-    assert buffer.nbytes == 4 * 5272
+    # + 4 valid + 4 candidates x 3 features x 4 B), plus action 8 B + reward 4 B + done 4 B
+    # = 2 x (128 + 2304 + 192 + 4 + 48) + 16 = 5368 B.
+    assert buffer.nbytes == 4 * 5368
 
 
 def test_replay_buffer_wraps_around_and_samples_filled_slots_only(builder: FeatureBuilder) -> None:
@@ -392,9 +399,11 @@ def test_replay_buffer_rejects_bad_transitions(builder: FeatureBuilder) -> None:
     changed = dataclasses.replace(obs.graph, node_x=obs.graph.node_x.clone())
     changed.node_x[0, 0] += 0.5  # a static junction column, not a request flag
     with pytest.raises(ValueError, match="other junction features"):
-        buffer.add(obs, 0, 0.0, RouteObservation(changed, obs.masks, obs.valid), False)
+        buffer.add(obs, 0, 0.0, RouteObservation(changed, obs.masks, obs.valid, obs.candidate_x), False)
     with pytest.raises(ValueError, match="only 0 and 1"):
-        buffer.add(obs, 0, 0.0, RouteObservation(obs.graph, obs.masks * 0.5, obs.valid), False)
+        buffer.add(obs, 0, 0.0, RouteObservation(obs.graph, obs.masks * 0.5, obs.valid, obs.candidate_x), False)
+    with pytest.raises(ValueError, match="0 candidate features but the buffer's first transition had 3"):
+        buffer.add(obs, 0, 0.0, RouteObservation(obs.graph, obs.masks, obs.valid), False)
 
 
 # ---- learning and repeatability -------------------------------------------------------------

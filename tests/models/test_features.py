@@ -21,6 +21,7 @@ from models.features import (
     NUM_NODE_FEATURES,
     REQUEST_NODE_COLUMNS,
     FeatureBuilder,
+    candidate_features,
     candidate_masks,
     feature_spec,
 )
@@ -205,3 +206,27 @@ def test_candidate_masks() -> None:
         candidate_masks([], num_edges=6, k=2)
     with pytest.raises(ValueError, match="candidate 0 has no edges"):
         candidate_masks([np.array([], dtype=np.int64)], num_edges=6, k=2)
+
+
+def test_candidate_features_by_hand() -> None:
+    # Request Ti = 100 s.
+    # A: Ta 150 s, Ti(route) 110 s, wait 30 s -> |150-100|/100 = 0.5 -> 0.5/3; (110-100)/100 = 0.1 -> 0.1/3; 30/150 = 0.2.
+    # B: Ta 500 s (5x Ti: clipped at 3), Ti(route) 100 s, no wait -> 1, 0, 0.
+    # C: Ta 90 s (faster than Ti: |Ta - Ti| counts), Ti(route) 95 s -> 0.1/3, 0, 0.
+    a = SimpleNamespace(actual_time=150.0, ideal_time=110.0, signal_wait=30.0)
+    b = SimpleNamespace(actual_time=500.0, ideal_time=100.0, signal_wait=0.0)
+    c = SimpleNamespace(actual_time=90.0, ideal_time=95.0, signal_wait=0.0)
+    got = candidate_features([a, b, c], ideal_time=100.0, k=4)
+    want = torch.tensor([[0.5 / 3, 0.1 / 3, 0.2], [1.0, 0.0, 0.0], [0.1 / 3, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    torch.testing.assert_close(got, want)
+    assert feature_spec()["candidate"][0]["name"] == "time_excess"
+
+
+def test_candidate_features_reject_bad_times() -> None:
+    good = SimpleNamespace(actual_time=150.0, ideal_time=110.0, signal_wait=30.0)
+    with pytest.raises(ValueError, match="ideal time must be a positive number of seconds, got 0.0.*CandidateGenerator.ideal_time"):
+        candidate_features([good], ideal_time=0.0, k=2)
+    with pytest.raises(ValueError, match="candidate 0 has times Ta=nan"):
+        candidate_features([SimpleNamespace(actual_time=float("nan"), ideal_time=1.0, signal_wait=0.0)], ideal_time=1.0, k=2)
+    with pytest.raises(ValueError, match="at most k=1"):
+        candidate_features([good, good], ideal_time=100.0, k=1)

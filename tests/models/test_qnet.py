@@ -13,7 +13,15 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from models.features import NUM_EDGE_FEATURES, NUM_NODE_FEATURES, REQUEST_NODE_COLUMNS, FeatureBuilder, GraphFeatures, candidate_masks
+from models.features import (
+    NUM_CANDIDATE_FEATURES,
+    NUM_EDGE_FEATURES,
+    NUM_NODE_FEATURES,
+    REQUEST_NODE_COLUMNS,
+    FeatureBuilder,
+    GraphFeatures,
+    candidate_masks,
+)
 from models.network import RoadNetwork
 from models.qnet import QNetConfig, RouteQNetwork
 from models.snapshot import Snapshot
@@ -30,6 +38,10 @@ def _random_graph(num_nodes: int, num_edges: int, gen: torch.Generator, source: 
     edge_index = torch.randint(0, num_nodes, (2, num_edges), generator=gen)
     edge_attr = torch.rand((num_edges, NUM_EDGE_FEATURES), generator=gen)
     return GraphFeatures(node_x=node_x, edge_index=edge_index, edge_attr=edge_attr)
+
+
+def _candidate_x(k: int, gen: torch.Generator) -> torch.Tensor:
+    return torch.rand((k, NUM_CANDIDATE_FEATURES), generator=gen)
 
 
 def _with_request(graph: GraphFeatures, source: int, destination: int) -> GraphFeatures:
@@ -98,14 +110,15 @@ def test_incremental_equals_full_on_random_graphs(num_layers: int, seed: int) ->
     graph = _random_graph(200, 250, gen, source=3, destination=17)
     masks = (torch.rand((5, 250), generator=gen) < 0.03).float()
     masks[0, :] = 0.0  # a padded candidate: only the request flags differ from the base
+    cx = _candidate_x(5, gen)
     with torch.no_grad():
-        full = net(graph, masks)
+        full = net(graph, masks, candidate_x=cx)
         base = net.base_pass(graph)
-        incremental = net.score_incremental(graph, masks, base)
+        incremental = net.score_incremental(graph, masks, base, candidate_x=cx)
         # The base pass is request-independent: reuse it for another request on the same snapshot.
         other = _with_request(graph, 42, 99)
-        full_other = net(other, masks)
-        incremental_other = net.score_incremental(other, masks, base)
+        full_other = net(other, masks, candidate_x=cx)
+        incremental_other = net.score_incremental(other, masks, base, candidate_x=cx)
     assert torch.isfinite(full).all()
     torch.testing.assert_close(incremental, full, atol=TOLERANCE, rtol=0)
     torch.testing.assert_close(incremental_other, full_other, atol=TOLERANCE, rtol=0)
@@ -122,15 +135,16 @@ def test_incremental_equals_full_on_a_2000_node_road_graph() -> None:
     graph = _random_graph(num_nodes, edge_index.shape[1], gen, source, destination)
     graph = GraphFeatures(graph.node_x, torch.from_numpy(edge_index), graph.edge_attr)
     masks, _ = candidate_masks(paths, edge_index.shape[1], 5)
+    cx = _candidate_x(5, gen)
     for num_layers in (2, 3):
         net = _net(num_layers, 11)
         with torch.no_grad():
             t0 = time.perf_counter()
-            full = net(graph, masks)
+            full = net(graph, masks, candidate_x=cx)
             t1 = time.perf_counter()
             base = net.base_pass(graph)
             t2 = time.perf_counter()
-            incremental = net.score_incremental(graph, masks, base)
+            incremental = net.score_incremental(graph, masks, base, candidate_x=cx)
             t3 = time.perf_counter()
         torch.testing.assert_close(incremental, full, atol=TOLERANCE, rtol=0)
         print(
@@ -144,10 +158,11 @@ def test_batch_equals_one_by_one() -> None:
     net = _net(3, 5)
     graph = _random_graph(80, 200, gen)
     masks = (torch.rand((4, 200), generator=gen) < 0.1).float()
+    cx = _candidate_x(4, gen)
     with torch.no_grad():
-        batch = net(graph, masks)
-        alone = torch.cat([net(graph, masks[k : k + 1]) for k in range(4)])
-        incremental_alone = torch.cat([net.score_incremental(graph, masks[k : k + 1]) for k in range(4)])
+        batch = net(graph, masks, candidate_x=cx)
+        alone = torch.cat([net(graph, masks[k : k + 1], candidate_x=cx[k : k + 1]) for k in range(4)])
+        incremental_alone = torch.cat([net.score_incremental(graph, masks[k : k + 1], candidate_x=cx[k : k + 1]) for k in range(4)])
     torch.testing.assert_close(batch, alone, atol=TOLERANCE, rtol=0)
     torch.testing.assert_close(incremental_alone, alone, atol=TOLERANCE, rtol=0)
 
@@ -160,9 +175,10 @@ def test_invalid_candidates_get_minus_infinity() -> None:
     masks[0, :5] = 1.0
     masks[1, 5:9] = 1.0
     valid = torch.tensor([True, True, False])
+    cx = _candidate_x(3, gen)
     with torch.no_grad():
-        q = net(graph, masks, valid)
-        qi = net.score_incremental(graph, masks, valid=valid)
+        q = net(graph, masks, valid, candidate_x=cx)
+        qi = net.score_incremental(graph, masks, valid=valid, candidate_x=cx)
     assert torch.isfinite(q[:2]).all() and q[2] == float("-inf")
     torch.testing.assert_close(qi, q)
 
@@ -172,7 +188,7 @@ def test_gradients_reach_every_parameter() -> None:
     net = _net(2, 4).train()
     graph = _random_graph(40, 100, gen)
     masks = (torch.rand((3, 100), generator=gen) < 0.1).float()
-    net(graph, masks).sum().backward()
+    net(graph, masks, candidate_x=_candidate_x(3, gen)).sum().backward()
     missing = [name for name, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
     assert not missing, missing
 
@@ -193,10 +209,11 @@ def test_end_to_end_with_feature_builder(tmp_path: Path) -> None:
     source, destination, paths = _candidate_paths(network.num_junctions, edge_index, 3, rng)
     graph = builder.build(snap, source, destination)
     masks, valid = candidate_masks(paths[:2], network.num_edges, 3)
+    cx = _candidate_x(3, torch.Generator().manual_seed(0))
     net = _net(3, 0)
     with torch.no_grad():
-        q = net(graph, masks, valid)
-        qi = net.score_incremental(graph, masks, net.base_pass(graph), valid)
+        q = net(graph, masks, valid, candidate_x=cx)
+        qi = net.score_incremental(graph, masks, net.base_pass(graph), valid, candidate_x=cx)
     torch.testing.assert_close(qi, q, atol=TOLERANCE, rtol=0)
     assert q[2] == float("-inf")
 
@@ -206,6 +223,12 @@ def test_wrong_inputs_say_how_to_fix() -> None:
     net = _net(2, 0)
     graph = _random_graph(10, 20, gen)
     masks = torch.zeros((2, 20))
+    with pytest.raises(ValueError, match=r"reads 3 candidate features \(time_excess.*models.features.candidate_features"):
+        net(graph, masks)
+    with pytest.raises(ValueError, match=r"candidate_x has shape \(3, 3\).*\(K, F_c\) = \(2, 3\)"):
+        net(graph, masks, candidate_x=torch.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"candidate_x must be \(B, K, F_c\) with B = 1"):
+        net.forward_batch([graph], masks[None], candidate_x=torch.zeros((2, 3)))
     narrow = GraphFeatures(graph.node_x, graph.edge_index, graph.edge_attr[:, :-1])
     with pytest.raises(ValueError, match=r"edge_attr has shape \(20, 11\).*expects \(20, 12\).*occupancy, vehicle_density"):
         net(narrow, masks)
@@ -218,7 +241,7 @@ def test_wrong_inputs_say_how_to_fix() -> None:
     base = net.base_pass(graph)
     changed = GraphFeatures(graph.node_x, graph.edge_index, graph.edge_attr + 0.1)
     with pytest.raises(ValueError, match="another snapshot.*base_pass"):
-        net.score_incremental(changed, masks, base)
+        net.score_incremental(changed, masks, base, candidate_x=torch.zeros((2, NUM_CANDIDATE_FEATURES)))
 
 
 def test_config_round_trip_and_validation() -> None:
@@ -228,3 +251,24 @@ def test_config_round_trip_and_validation() -> None:
         QNetConfig(num_layers=0)
     with pytest.raises(ValueError, match="unknown Q-network config keys"):
         QNetConfig.from_dict({"hidden": 3})
+
+
+def test_candidate_features_steer_the_q_values_and_can_be_left_out() -> None:
+    gen = torch.Generator().manual_seed(9)
+    net = _net(2, 9)
+    graph = _random_graph(30, 60, gen)
+    masks = (torch.rand((3, 60), generator=gen) < 0.2).float()
+    cx = _candidate_x(3, gen)
+    with torch.no_grad():
+        q = net(graph, masks, candidate_x=cx)
+        q_other = net(graph, masks, candidate_x=cx.flip(0))
+    assert not torch.allclose(q, q_other), "the head must read candidate_x"
+
+    torch.manual_seed(0)
+    without = RouteQNetwork(QNetConfig(hidden_size=16, head_hidden=16, num_layers=2, candidate_features=0)).eval()
+    with torch.no_grad():
+        plain = without(graph, masks)
+        incremental = without.score_incremental(graph, masks)
+    torch.testing.assert_close(incremental, plain, atol=TOLERANCE, rtol=0)
+    with pytest.raises(ValueError, match="candidate_features must be a non-negative integer"):
+        QNetConfig(candidate_features=-1)

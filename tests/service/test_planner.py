@@ -15,7 +15,7 @@ import torch
 
 from models.bundle import BundleError, BundleManifest, LoadedBundle, TrainingSummary, load_bundle_bytes, save_bundle, utc_now
 from models.errors import NoActiveModelError, RouteQueryError, SnapshotMismatchError, UnreachableError
-from models.features import candidate_masks, feature_spec
+from models.features import candidate_features, candidate_masks, feature_spec
 from models.network import JUNCTION_SIMPLE, ROAD_STRAIGHT, RoadNetwork
 from models.paths import edge_costs
 from models.preferences import DPM_V1, DPM_V2, PreferenceVector
@@ -129,8 +129,10 @@ def full_q_values(planner: Planner, model: ActiveModel, plan: RoutePlan, snapsho
     source = network.junction_index[plan.junctions[0]]
     graph = planner.features.build(snapshot, source, destination)
     masks, _ = candidate_masks(candidate_edges, network.num_edges, len(candidate_edges))
+    paths = [planner.generator.path_from_edges(edges, snapshot) for edges in candidate_edges]
+    candidate_x = candidate_features(paths, planner.generator.ideal_time(source, destination), len(paths))
     with torch.inference_mode():
-        return model.qnet(graph, masks).tolist()
+        return model.qnet(graph, masks, candidate_x=candidate_x).tolist()
 
 
 # ---- model selection ------------------------------------------------------------------------

@@ -12,7 +12,7 @@ import torch
 
 from models.bundle import load_bundle
 from models.preferences import DPM_V1
-from models.rewards import RewardWeights, route_reward_from_snapshot
+from models.rewards import RewardWeights, route_reward_from_snapshot, time_reward
 from simulator_bridge.route_env import EnvConfig, RouteEnv
 from simulator_bridge.scenario import Scenario
 
@@ -137,6 +137,15 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     rows = list(csv.DictReader((tmp_path / "eval" / "requests.csv").open()))
     assert len(rows) == len(stats) * SMALL.requests_per_episode
     assert np.isfinite([float(r["realized_time"]) for r in rows if r["realized_time"]]).all()
+    # The preference reward of each row, from its parts: r_generic = 0.7 r_t + 0.3 r_f gives r_f,
+    # and r[dpm-v1] = 0.6 r_p + 0.3 r_t + 0.1 r_f.
+    for r in rows:
+        r_t = time_reward(float(r["ideal_time"]), float(r["actual_time"]))
+        r_f = (float(r["reward_generic"]) - 0.7 * r_t) / 0.3
+        assert float(r["reward[dpm-v1]"]) == pytest.approx(0.6 * float(r["satisfaction[dpm-v1]"]) + 0.3 * r_t + 0.1 * r_f, abs=2e-3)
+    assert stats["dpm-v1"]["mean_reward_preference_weights"]["dpm-v1"] == pytest.approx(
+        np.mean([float(r["reward[dpm-v1]"]) for r in rows if r["policy"] == "dpm-v1"]), abs=1e-3
+    )
     # The Fig. 3 search ran on the generic model; a 3-episode model need not show the behaviour,
     # but when it does, the 120 s red is avoided and the 15 s one is not.
     signal = report["signal_route_map"]
