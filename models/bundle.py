@@ -221,7 +221,8 @@ def load_bundle_bytes(
 
     manifest_raw, weights_raw = _read_members(data)
     manifest = _parse_manifest(manifest_raw)
-    state_dict = _parse_weights(weights_raw, manifest)
+    # Checked before the weights: another feature spec also means other tensor shapes, and the
+    # spec says why (and what to do) where a shape mismatch would not.
     if expected_feature_spec is not None and manifest.feature_spec != expected_feature_spec:
         differing = sorted(
             key
@@ -233,6 +234,7 @@ def load_bundle_bytes(
             f"{manifest.feature_spec.get('version')!r}; this node computes {expected_feature_spec.get('version')!r} "
             f"(differing entries: {', '.join(differing)}); retrain the model with this code's features"
         )
+    state_dict = _parse_weights(weights_raw, manifest)
     if expected_fingerprint is not None and manifest.network_fingerprint != expected_fingerprint:
         raise BundleError(
             f"bundle {manifest.ref} was trained on network {manifest.network_fingerprint[:12]}…, "

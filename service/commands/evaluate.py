@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from models.bundle import load_bundle
+from models.features import feature_spec
 from models.errors import EdgerouteError
 
 
@@ -31,7 +32,7 @@ def _run(args: argparse.Namespace) -> int:
         scenario.begin_time(period)  # a misspelled period fails before any simulation starts
     if args.seeds < 1 or args.requests < 1:
         raise EdgerouteError("--seeds and --requests must be at least 1")
-    bundles = [load_bundle(b, expected_fingerprint=scenario.network.fingerprint) for b in args.bundles]
+    bundles = [load_bundle(b, expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec()) for b in args.bundles]
     kinds = [b.manifest.kind for b in bundles]
     if kinds.count("generic") != 1:
         raise EdgerouteError(f"give exactly one generic bundle (got {kinds.count('generic')})")

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from models.bundle import load_bundle
+from models.features import feature_spec
 from models.dqn import DQNConfig
 from models.errors import EdgerouteError
 from models.preferences import PreferenceVector
@@ -71,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
     else:
         name, pref = _preference(args)
         bundle_id, weights = args.bundle_id or name, RewardWeights.PREFERENCE
-        init = load_bundle(args.init, expected_fingerprint=scenario.network.fingerprint)
+        init = load_bundle(args.init, expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
         # Fine-tuning starts from a policy that already routes well: explore less, and sooner.
         dqn = DQNConfig(
             seed=args.seed, batch_size=16, train_frequency=2, gamma=args.gamma,

@@ -358,6 +358,18 @@ def test_rejects_a_feature_spec_mismatch() -> None:
     rejects(bundle_bytes(), r"differing entries: traffic_high_occupancy\)", expected_feature_spec=other_threshold)
 
 
+def test_a_bundle_of_an_older_feature_spec_is_told_to_retrain_not_shown_a_shape_error() -> None:
+    # A spec-2 bundle: no candidate features, so its head is 3 columns narrower than this code's.
+    old_spec = {key: value for key, value in feature_spec().items() if key != "candidate"} | {"version": 2}
+    old_arch = {key: value for key, value in ARCH.to_dict().items() if key != "candidate_features"}
+    old_weights = RouteQNetwork(QNetConfig(**old_arch, candidate_features=0)).state_dict()
+    doc = manifest_doc(architecture=old_arch, feature_spec=old_spec)
+    rejects(bundle_bytes(doc=doc, weights=old_weights), r"shape", expected_fingerprint=FINGERPRINT)
+    rejects(bundle_bytes(doc=doc, weights=old_weights),
+            rf"feature spec version 2; this node computes {FEATURE_SPEC_VERSION} \(differing entries: candidate, version\); retrain",
+            expected_feature_spec=feature_spec())
+
+
 def test_rejects_a_preference_bundle_without_attribute_vector() -> None:
     rejects(bundle_bytes(doc=manifest_doc(attribute_vector=None, priorities=())), r"preference bundle dpm-v1@2 has no attribute_vector")
     rejects(bundle_bytes(doc=manifest_doc(attribute_vector={}, priorities=())), r"preference bundle dpm-v1@2 has no attribute_vector")
