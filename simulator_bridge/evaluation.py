@@ -36,7 +36,7 @@ from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
 from models.qnet import QNetConfig, RouteQNetwork
-from models.rewards import RewardWeights, edge_satisfaction, route_reward_from_snapshot, time_reward
+from models.rewards import RewardWeights, edge_satisfaction, route_reward, route_reward_from_snapshot, time_reward
 from models.snapshot import SIGNAL_RED, Snapshot
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
@@ -159,10 +159,14 @@ def run_policy_episode(
             s_e = edge_satisfaction(pref, codes)
             record.satisfaction[name] = float(s_e.mean())
             record.satisfied_share[name] = float((s_e > 0.5).mean())
-            weights = RewardWeights.PREFERENCE
-            record.reward_preference[name] = (
-                weights.satisfaction * record.satisfaction[name] + weights.time * generic.time + weights.flow * generic.flow
-            )
+            record.reward_preference[name] = route_reward(
+                RewardWeights.PREFERENCE,
+                ideal_time=req.ideal_time,
+                actual_time=path.actual_time,
+                occupancy=req.snapshot.occupancy,
+                preference=pref,
+                route_edge_codes=codes,
+            ).total
         records.append(record)
         _, _, done, _, _ = env.step_path(path)
     env.drain(DRAIN_LIMIT_S)
