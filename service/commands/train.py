@@ -6,9 +6,9 @@ import argparse
 from pathlib import Path
 
 from models.bundle import load_bundle
-from models.features import feature_spec
 from models.dqn import DQNConfig
 from models.errors import EdgerouteError
+from models.features import feature_spec
 from models.preferences import PreferenceVector
 from models.rewards import RewardWeights
 
