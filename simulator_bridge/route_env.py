@@ -8,8 +8,10 @@ chosen route is inserted into SUMO as a real vehicle, which then drives it and l
 for later requests.
 
 Reset reuses the SUMO process: the first reset runs the period's warm-up once and saves SUMO's
-state at the reference time; every later reset loads that state, then runs a seeded random offset
-so that episodes meet different traffic.
+state at the reference time; every reset, the first included, then loads that state with SUMO's
+random generators seeded from the episode's seed, and runs a seeded random offset so that episodes
+meet different traffic. An episode is thus a function of its seed (and the env's, which fixes the
+warm-up): the same seed meets the same background traffic whatever ran before it.
 
 Each request plans on the live snapshot with its travel times averaged over the last signal
 cycles (``models.travel_time.TravelTimeSmoother``), as the service does; a reset therefore runs
@@ -42,6 +44,9 @@ from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
+
+
+SUMO_SEED_LIMIT = 2**31 - 1  # SUMO reads --seed as a C int
 
 
 @dataclass(frozen=True)
@@ -127,7 +132,7 @@ class RouteEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self._restore_reference_state()
+        self._restore_reference_state(sumo_seed=int(self._rng.integers(0, SUMO_SEED_LIMIT)))
         self._advance_random_offset()
         self._warm_up_travel_times()
         self._episode += 1
@@ -168,7 +173,7 @@ class RouteEnv(gym.Env):
 
     # ---- step helpers ---------------------------------------------------------------------------
 
-    def _restore_reference_state(self) -> None:
+    def _restore_reference_state(self, *, sumo_seed: int) -> None:
         if self._state_file is None:
             self.simulation.start()
             warmup = self.scenario.reference_time(self.period) - self.simulation.sim_time
@@ -176,8 +181,8 @@ class RouteEnv(gym.Env):
                 self.simulation.step(warmup)
             self._state_file = Path(self._tmp.name) / "reference.state.xml.gz"
             self.simulation.save_state(self._state_file)
-        else:
-            self.simulation.load_state(self._state_file)
+        # Loaded even right after saving, so that the first episode draws like every other.
+        self.simulation.load_state(self._state_file, seed=sumo_seed)
 
     def _advance_random_offset(self) -> None:
         steps = int(self._rng.integers(0, int(self.config.max_start_offset_s) + 1))

@@ -414,10 +414,16 @@ class Simulation:
         self._require_started()
         libsumo.simulation.saveState(str(path))
 
-    def load_state(self, path: str | Path) -> None:
-        """Jump back to a saved state in the same process: an episode reset without the warm-up."""
+    def load_state(self, path: str | Path, *, seed: int | None = None) -> None:
+        """Jump back to a saved state in the same process: an episode reset without the warm-up.
+
+        SUMO reloads the scenario from the state with its random generators seeded by ``seed``
+        (default: this simulation's seed), so a state and a seed always go on the same way.
+        Loading the state into the running simulation (``simulation.loadState``) would leave the
+        generators where the last run left them, even with ``--save-state.rng``.
+        """
         self._require_started()
-        libsumo.simulation.loadState(str(path))
+        libsumo.load([*self.sumo_args(seed), "--load-state", str(path)])
         self._after_load()
 
     def add_vehicle(self, vehicle_id: str, edge_ids: Sequence[str], *, type_id: str | None = None) -> None:

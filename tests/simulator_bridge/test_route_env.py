@@ -88,6 +88,32 @@ def test_reset_reuses_the_process_and_a_seed_repeats_the_requests(scenario: Scen
         env.close()
 
 
+def test_a_seed_repeats_the_background_traffic_whatever_ran_before(scenario: Scenario) -> None:
+    env = RouteEnv(scenario, "morning", weights=RewardWeights.GENERIC, config=SMALL, seed=0)
+
+    def episode(seed: int) -> tuple[list[list[float]], list[float], dict[str, float]]:
+        env.reset(seed=seed)
+        occupancy, rewards, done = [], [], False
+        while not done:
+            occupancy.append(env.request.snapshot.occupancy.tolist())
+            _, reward, done, _, _ = env.step(0)
+            rewards.append(reward)
+        env.drain(900.0)
+        # Vehicle ids carry the episode number; the trip a request made is what must repeat.
+        realized = {vid.rsplit(".", 1)[-1]: arrive - depart for vid, (depart, arrive) in env.simulation.arrivals.items()}
+        return occupancy, rewards, realized
+
+    try:
+        first = episode(5)
+        other = episode(6)
+        again = episode(5)
+    finally:
+        env.close()
+    assert len(first[2]) == SMALL.requests_per_episode
+    assert again == first
+    assert other[0] != first[0]  # a different seed meets different traffic
+
+
 def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path: Path) -> None:
     from models.dqn import DQNConfig
     from simulator_bridge.training import TrainConfig, train
