@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import scipy.stats
 import torch
 
 from models.bundle import LoadedBundle
@@ -180,6 +181,44 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
+def paired_difference(mine: list[float], theirs: list[float], episodes: list[object]) -> dict[str, object]:
+    """Mean of ``mine - theirs`` over paired requests, with a 95 % interval.
+
+    Requests of one episode share its traffic, so they are not independent draws: the episode is
+    the unit, and the interval is Student's t over the episodes' mean differences (none with
+    fewer than two episodes).
+    """
+    if not len(mine) == len(theirs) == len(episodes) or not mine:
+        raise ValueError(f"need the same number (> 0) of paired rewards and episode labels, got {len(mine)}, {len(theirs)}, {len(episodes)}")
+    by_episode: dict[object, list[float]] = {}
+    for a, b, episode in zip(mine, theirs, episodes):
+        by_episode.setdefault(episode, []).append(a - b)
+    means = np.array([np.mean(d) for d in by_episode.values()])
+    mean = float(np.mean(np.concatenate([np.asarray(d) for d in by_episode.values()])))
+    ci95: list[float] | None = None
+    if len(means) >= 2:
+        half = float(scipy.stats.t.ppf(0.975, len(means) - 1) * np.std(means, ddof=1) / math.sqrt(len(means)))
+        centre = float(np.mean(means))
+        ci95 = [centre - half, centre + half]
+    return {"mean_difference": mean, "ci95": ci95, "episodes": len(means), "requests": len(mine)}
+
+
+def _versus_greedy(records: list[RequestRecord], preferences: dict[str, PreferenceVector]) -> dict[str, dict[str, object]]:
+    """Each learned policy against greedy best-of-K under its own weights, request by request."""
+    by_key = {(r.policy, r.seed, r.index): r for r in records}
+    pairs: dict[str, tuple[str, Callable[[RequestRecord], float]]] = {"generic": ("greedy-best-of-k", lambda r: r.reward_generic)}
+    for name in preferences:
+        pairs[name] = (f"greedy-best-of-k[{name}]", lambda r, name=name: r.reward_preference[name])
+    out: dict[str, dict[str, object]] = {}
+    for name, (baseline, reward) in pairs.items():
+        matched = [(r, by_key[(baseline, r.seed, r.index)]) for r in records if r.policy == name and (baseline, r.seed, r.index) in by_key]
+        if matched:
+            out[name] = {"baseline": baseline} | paired_difference(
+                [reward(a) for a, _ in matched], [reward(b) for _, b in matched], [a.seed for a, _ in matched]
+            )
+    return out
+
+
 def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVector]) -> dict[str, dict[str, object]]:
     """Per policy: the paper's metrics, plus realized travel times."""
     out: dict[str, dict[str, object]] = {}
@@ -219,6 +258,8 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             stats["satisfaction_improvement_vs_generic"] = {
                 p: stats["satisfaction"][p] / generic["satisfaction"][p] - 1.0 for p in preferences  # type: ignore[index]
             }
+    for name, comparison in _versus_greedy(records, preferences).items():
+        out[name]["vs_greedy"] = comparison
     return out
 
 
@@ -346,14 +387,27 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
         greedy = stats.get("greedy-best-of-k")
         if generic and greedy:
             check(period, "generic: mean reward (generic weights) at least greedy best-of-K's", generic["mean_reward_generic_weights"],
-                  f">= {greedy['mean_reward_generic_weights']:.3f}", generic["mean_reward_generic_weights"] >= greedy["mean_reward_generic_weights"])
+                  f">= {greedy['mean_reward_generic_weights']:.3f}{_paired_note(generic)}",
+                  generic["mean_reward_generic_weights"] >= greedy["mean_reward_generic_weights"])
         for name in PAPER_SATISFACTION_GAIN:
             model, greedy_pref = stats.get(name), stats.get(f"greedy-best-of-k[{name}]")
             if model and greedy_pref:
                 mine, greedy_reward = model["mean_reward_preference_weights"][name], greedy_pref["mean_reward_preference_weights"][name]
                 check(period, f"{name}: mean reward (its weights) at least greedy best-of-K's under them", mine,
-                      f">= {greedy_reward:.3f}", mine >= greedy_reward)
+                      f">= {greedy_reward:.3f}{_paired_note(model)}", mine >= greedy_reward)
     return checks
+
+
+def _paired_note(stats: dict[str, object]) -> str:
+    """"; paired difference −0.002, 95 % CI [−0.005, +0.001]" for a goal's bound, when measured."""
+    paired = stats.get("vs_greedy")
+    if not paired:
+        return ""
+    note = f"; paired difference {paired['mean_difference']:+.4f}"  # type: ignore[index]
+    if paired["ci95"]:  # type: ignore[index]
+        low, high = paired["ci95"]  # type: ignore[index]
+        note += f", 95 % CI [{low:+.4f}, {high:+.4f}] over {paired['episodes']} episodes"  # type: ignore[index]
+    return note
 
 
 def render_markdown(report: dict[str, object]) -> str:

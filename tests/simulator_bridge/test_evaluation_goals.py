@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from simulator_bridge.evaluation import goal_checks, render_markdown
+import pytest
+
+from models.preferences import DPM_V1
+from simulator_bridge.evaluation import RequestRecord, goal_checks, paired_difference, render_markdown, summarise
 
 
 def policy(
@@ -71,6 +74,51 @@ def test_goal_checks_on_worked_numbers() -> None:
         assert checks[goal]["met"] is met, goal
     # The fastest path minimises Ta, so its gain is the most any policy can reach: the bound says so.
     assert checks["generic: mean |Ta-Ti| better than shortest distance"]["bound"] == ">= 46% (fastest path, the bound: 55%)"
+    # Without a paired comparison in the report, the bound is greedy's mean alone.
+    assert checks["generic: mean reward (generic weights) at least greedy best-of-K's"]["bound"] == ">= 0.860"
+
+
+def test_paired_difference_on_worked_numbers() -> None:
+    # Episode a: differences 0.01, 0.01; b: 0.02; c: 0.03, 0.03, 0.03. Mean over the six
+    # requests (0.02 + 0.02 + 0.09) / 6 = 0.0216667. Episode means 0.01, 0.02, 0.03: centre
+    # 0.02, sd 0.01, se 0.01 / sqrt(3) = 0.0057735, t(0.975, 2) = 4.3027, half-width 0.024841.
+    mine = [0.51, 0.61, 0.72, 0.83, 0.43, 0.93]
+    theirs = [0.50, 0.60, 0.70, 0.80, 0.40, 0.90]
+    result = paired_difference(mine, theirs, ["a", "a", "b", "c", "c", "c"])
+    assert result["mean_difference"] == pytest.approx(0.0216667, abs=1e-6)
+    assert result["ci95"] == pytest.approx([0.02 - 0.024841, 0.02 + 0.024841], abs=1e-5)
+    assert (result["episodes"], result["requests"]) == (3, 6)
+    # One episode gives a mean and no interval.
+    assert paired_difference([0.5], [0.4], ["a"])["ci95"] is None
+    with pytest.raises(ValueError, match="same number"):
+        paired_difference([0.5, 0.6], [0.4], ["a", "a"])
+
+
+def test_summary_pairs_each_model_with_its_greedy_request_by_request() -> None:
+    def record(policy: str, seed: int, index: int, generic: float, pref: float) -> RequestRecord:
+        return RequestRecord(policy, "afternoon", seed, f"v{index}", 0, 1, 10.0, 12.0, 100.0, 10.0, generic, 1.0,
+                             satisfaction={"dpm-v1": 0.5}, satisfied_share={"dpm-v1": 0.5},
+                             reward_preference={"dpm-v1": pref}, realized_time=12.0, index=index)  # fmt: skip
+
+    records = [
+        record("shortest-distance", 1, 0, 0.40, 0.40),
+        record("greedy-best-of-k", 1, 0, 0.60, 0.50), record("greedy-best-of-k", 2, 0, 0.70, 0.50),
+        record("generic", 1, 0, 0.58, 0.50), record("generic", 2, 0, 0.66, 0.50),
+        record("greedy-best-of-k[dpm-v1]", 1, 0, 0.50, 0.80), record("greedy-best-of-k[dpm-v1]", 2, 0, 0.50, 0.70),
+        record("dpm-v1", 1, 0, 0.50, 0.81), record("dpm-v1", 2, 0, 0.50, 0.73),
+    ]  # fmt: skip
+    stats = summarise(records, {"dpm-v1": DPM_V1})
+    # generic: -0.02 and -0.04, mean -0.03; sd 0.0141421, se 0.01, t(0.975, 1) = 12.7062.
+    assert stats["generic"]["vs_greedy"]["baseline"] == "greedy-best-of-k"
+    assert stats["generic"]["vs_greedy"]["mean_difference"] == pytest.approx(-0.03)
+    assert stats["generic"]["vs_greedy"]["ci95"] == pytest.approx([-0.03 - 0.127062, -0.03 + 0.127062], abs=1e-5)
+    # dpm-v1 is paired on its own reward: +0.01 and +0.03.
+    assert stats["dpm-v1"]["vs_greedy"]["baseline"] == "greedy-best-of-k[dpm-v1]"
+    assert stats["dpm-v1"]["vs_greedy"]["mean_difference"] == pytest.approx(0.02)
+    assert "vs_greedy" not in stats["shortest-distance"]
+    report = {"periods": {"afternoon": stats}}
+    bound = {c["goal"]: c["bound"] for c in goal_checks(report)}["generic: mean reward (generic weights) at least greedy best-of-K's"]
+    assert bound == ">= 0.650; paired difference -0.0300, 95 % CI [-0.1571, +0.0971] over 2 episodes"
 
 
 def test_report_markdown_lists_the_goals_and_names_the_misses() -> None:
