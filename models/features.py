@@ -71,9 +71,10 @@ from models.preferences import TRAFFIC_HIGH_OCCUPANCY
 from models.snapshot import Snapshot
 from models.travel_time import TRAVEL_TIME_TIME_CONSTANT_S
 
-FEATURE_SPEC_VERSION = 3
-"""3: adds the per-candidate features (``CANDIDATE_FEATURES``). 2: travel_time is the
-cycle-averaged value of ``models.travel_time`` (1 was SUMO's last step)."""
+FEATURE_SPEC_VERSION = 4
+"""4: adds the candidate's immediate reward (``immediate_reward``). 3: adds the per-candidate
+features (``CANDIDATE_FEATURES``). 2: travel_time is the cycle-averaged value of
+``models.travel_time`` (1 was SUMO's last step)."""
 
 CAR_SPACE_M = 7.5
 MAX_LANES = 3
@@ -112,6 +113,7 @@ CANDIDATE_FEATURES: tuple[tuple[str, str], ...] = (
     ("time_excess", "min(|Ta - Ti| / Ti, 3) / 3, Ti the request's ideal time, Ta the candidate's estimate"),
     ("free_flow_excess", "min((Ti(route) - Ti) / Ti, 3) / 3, Ti(route) the candidate's free-flow time"),
     ("signal_wait_share", "expected signal wait / Ta, 0..1"),
+    ("immediate_reward", "the candidate's reward r = ω_p r_p + ω_t r_t + ω_f r_f under the model's own weights and attribute vector, 0..1"),
 )
 SELECTED_FEATURE = ("selected", "1 on the candidate path's edges else 0; appended by the Q-network as the last edge column")
 
@@ -121,6 +123,7 @@ CANDIDATE_FEATURE_NAMES: tuple[str, ...] = tuple(name for name, _ in CANDIDATE_F
 NUM_EDGE_FEATURES = len(EDGE_FEATURES)
 NUM_NODE_FEATURES = len(NODE_FEATURES)
 NUM_CANDIDATE_FEATURES = len(CANDIDATE_FEATURES)
+IMMEDIATE_REWARD_COLUMN = CANDIDATE_FEATURE_NAMES.index("immediate_reward")
 # Columns of node_x that depend on the request rather than on the snapshot.
 REQUEST_NODE_COLUMNS: tuple[int, ...] = (NODE_FEATURE_NAMES.index("is_source"), NODE_FEATURE_NAMES.index("is_destination"))
 
@@ -273,17 +276,27 @@ def candidate_masks(candidates: Sequence[Any], num_edges: int, k: int) -> tuple[
     return masks, valid
 
 
-def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int) -> torch.Tensor:
+def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int, immediate_rewards: Sequence[float]) -> torch.Tensor:
     """(k, NUM_CANDIDATE_FEATURES) float32 features of up to ``k`` candidates of one request.
 
     Each candidate is a ``CandidatePath`` (``actual_time``, ``ideal_time``, ``signal_wait``);
     ``ideal_time`` is the request's Ti (``CandidateGenerator.ideal_time``), the same the reward
-    uses. Padding rows (fewer than ``k`` candidates) are zero, as in ``candidate_masks``.
+    uses. ``immediate_rewards`` are the candidates' rewards under the scoring model's weights
+    (``models.rewards.candidate_rewards``). Padding rows (fewer than ``k`` candidates) are zero,
+    as in ``candidate_masks``.
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     if len(candidates) > k:
         raise ValueError(f"got {len(candidates)} candidate paths but the model scores at most k={k}; pass the first {k}")
+    if len(immediate_rewards) != len(candidates):
+        raise ValueError(
+            f"got {len(immediate_rewards)} immediate rewards for {len(candidates)} candidates; "
+            "compute one per candidate with models.rewards.candidate_rewards"
+        )
+    bad = [r for r in immediate_rewards if not (math.isfinite(r) and -1e-9 <= r <= 1.0 + 1e-9)]
+    if bad:
+        raise ValueError(f"immediate rewards must lie in [0, 1], got {bad}; compute them with models.rewards.candidate_rewards")
     if not (math.isfinite(ideal_time) and ideal_time > 0):
         raise ValueError(
             f"the request's ideal time must be a positive number of seconds, got {ideal_time!r}; "
@@ -301,4 +314,5 @@ def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int) -> 
         out[row, 0] = min(abs(actual - ideal_time) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
         out[row, 1] = min(max(route_ideal - ideal_time, 0.0) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
         out[row, 2] = min(max(wait / actual, 0.0), 1.0)
+        out[row, IMMEDIATE_REWARD_COLUMN] = float(immediate_rewards[row])
     return out

@@ -12,7 +12,11 @@ Architecture, for a graph of N junctions and E roads and K candidates:
    quantities such as total travel time; the mean carries the typical road).
 4. An MLP maps the concatenated readout, with the candidate's own features (``candidate_x``: its
    time excess over the request's ideal time and the like, ``models.features.CANDIDATE_FEATURES``),
-   to the Q-value.
+   to the Q-value. With ``q_adds_immediate_reward`` the Q-value is the candidate's immediate
+   reward r(s, a) (a column of ``candidate_x``) plus the MLP's output: Q(s, a) = r(s, a) + γ E[V(s')]
+   by Bellman's equation, and r(s, a) is known exactly when the request is scored (the reward is
+   computed from the same snapshot), so the network learns only what comes after it. The MLP's
+   last layer starts at zero, so an untrained network ranks candidates as greedy best-of-K does.
 
 ``forward`` scores the K candidates as one batch of K graph copies that differ only in the
 ``selected`` column. ``score_incremental`` gives the same numbers by recomputing only what a
@@ -35,6 +39,7 @@ from models.features import (
     CANDIDATE_FEATURE_NAMES,
     EDGE_FEATURE_NAMES,
     FEATURE_SPEC_VERSION,
+    IMMEDIATE_REWARD_COLUMN,
     NODE_FEATURE_NAMES,
     NUM_CANDIDATE_FEATURES,
     NUM_EDGE_FEATURES,
@@ -64,6 +69,10 @@ class QNetConfig:
     """Learn GIN-E's ε (the weight of a node's own embedding against its neighbours' sum)."""
     path_sum_scale: float = 16.0
     """The path-edge sum is divided by this so that typical 5-50 road paths give O(1) inputs."""
+    q_adds_immediate_reward: bool = True
+    """Q = the candidate's immediate reward (``candidate_x[:, IMMEDIATE_REWARD_COLUMN]``) + the
+    MLP's output, which then learns the discounted value of what follows; needs the candidate
+    features. False: the MLP's output is the whole Q-value."""
 
     def __post_init__(self) -> None:
         for name in ("node_features", "edge_features", "hidden_size", "num_layers", "head_hidden"):
@@ -75,6 +84,14 @@ class QNetConfig:
             raise ValueError(f"QNetConfig.candidate_features must be a non-negative integer, got {value!r}")
         if not (isinstance(self.path_sum_scale, (int, float)) and self.path_sum_scale > 0):
             raise ValueError(f"QNetConfig.path_sum_scale must be positive, got {self.path_sum_scale!r}")
+        if not isinstance(self.q_adds_immediate_reward, bool):
+            raise ValueError(f"QNetConfig.q_adds_immediate_reward must be true or false, got {self.q_adds_immediate_reward!r}")
+        if self.q_adds_immediate_reward and self.candidate_features <= IMMEDIATE_REWARD_COLUMN:
+            raise ValueError(
+                f"QNetConfig.q_adds_immediate_reward reads candidate feature column {IMMEDIATE_REWARD_COLUMN} (immediate_reward), "
+                f"but candidate_features is {self.candidate_features}; use candidate_features={NUM_CANDIDATE_FEATURES} "
+                "or set q_adds_immediate_reward=False"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -133,6 +150,9 @@ class RouteQNetwork(nn.Module):
         )
         self.path_encoder = nn.Linear(2 * hidden + config.edge_features, hidden)
         self.head = nn.Sequential(nn.Linear(3 * hidden + config.candidate_features, config.head_hidden), nn.ReLU(), nn.Linear(config.head_hidden, 1))
+        if config.q_adds_immediate_reward:
+            nn.init.zeros_(self.head[-1].weight)
+            nn.init.zeros_(self.head[-1].bias)
 
     # ---- input checks --------------------------------------------------------------------
 
@@ -143,7 +163,7 @@ class RouteQNetwork(nn.Module):
             if width:
                 raise ValueError(
                     f"this network reads {width} candidate features ({', '.join(CANDIDATE_FEATURE_NAMES)}) but no "
-                    "candidate_x was given; build it with models.features.candidate_features(paths, ideal_time, k)"
+                    "candidate_x was given; build it with models.features.candidate_features(paths, ideal_time, k, immediate_rewards)"
                 )
             return torch.zeros((k, 0))
         if candidate_x.ndim != 2 or tuple(candidate_x.shape) != (k, width):
@@ -224,7 +244,10 @@ class RouteQNetwork(nn.Module):
             ],
             1,
         )
-        return self.head(readout).squeeze(1)
+        q = self.head(readout).squeeze(1)
+        if self.config.q_adds_immediate_reward:
+            q = q + candidate_x[:, IMMEDIATE_REWARD_COLUMN].to(q.dtype)
+        return q
 
     @staticmethod
     def _mask_invalid(q: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:

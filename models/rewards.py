@@ -97,11 +97,11 @@ def satisfied_edge_share(p: PreferenceVector, route_edge_codes: np.ndarray, thre
 
 
 def time_reward(ideal: float, actual: float) -> float:
-    """r_t = 1 − erf(|T_i − T_a| / T_i)."""
+    """r_t = 1 − erf(|T_i − T_a| / T_i); 0 for T_a = +inf (a route behind a standing queue), the limit."""
     if not (math.isfinite(ideal) and ideal > 0):
         raise ValueError(f"ideal time must be a positive number of seconds, got {ideal}; a route with no length has no time reward")
-    if not (math.isfinite(actual) and actual >= 0):
-        raise ValueError(f"actual time must be a finite number of seconds >= 0, got {actual}")
+    if math.isnan(actual) or actual < 0:
+        raise ValueError(f"actual time must be a number of seconds >= 0, got {actual}")
     return 1.0 - math.erf(abs(ideal - actual) / ideal)
 
 
@@ -226,3 +226,32 @@ def route_reward_from_snapshot(
         preference=preference,
         route_edge_codes=codes,
     )
+
+
+def candidate_rewards(
+    weights: RewardWeights,
+    network: RoadNetwork,
+    snapshot: Snapshot,
+    candidates: Sequence[Any],
+    *,
+    ideal_time: float,
+    preference: PreferenceVector | None = None,
+) -> list[float]:
+    """The total reward r of each candidate (``CandidatePath``: ``edges``, ``actual_time``) of one
+    request, as ``route_reward_from_snapshot`` gives it; the snapshot's edge codes are read once."""
+    codes = edge_attribute_codes(network, snapshot) if preference is not None else None
+    totals = []
+    for path in candidates:
+        edges = np.asarray(path.edges, dtype=np.int64)
+        if edges.size and (edges.min() < 0 or edges.max() >= network.num_edges):
+            raise ValueError(f"route edge indices must be in 0..{network.num_edges - 1}")
+        reward = route_reward(
+            weights,
+            ideal_time=ideal_time,
+            actual_time=float(path.actual_time),
+            occupancy=snapshot.occupancy,
+            preference=preference,
+            route_edge_codes=None if codes is None else codes[edges],
+        )
+        totals.append(reward.total)
+    return totals

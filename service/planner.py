@@ -69,7 +69,7 @@ from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, shared_length_fraction, signal_wait
 from models.preferences import PreferenceError, PreferenceVector, most_similar, preference_similarity
 from models.qnet import BasePass, QNetConfig, RouteQNetwork
-from models.rewards import RewardWeights, route_reward_from_snapshot
+from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
 
 DEFAULT_SIMILARITY_THRESHOLD = 0.75
@@ -354,7 +354,7 @@ class Planner:
         """Q-values of candidate paths that share one source and destination (``plan``'s scoring);
         ``ideal_time`` is the request's Ti (``CandidateGenerator.ideal_time``)."""
         masks, _ = candidate_masks(paths, self.network.num_edges, len(paths))
-        candidate_x = candidate_features(paths, ideal_time, len(paths))
+        candidate_x = self.candidate_x(model, snapshot, paths, ideal_time)
         node_x = torch.from_numpy(self.features.node_features(paths[0].source, paths[0].destination))
         with torch.inference_mode():
             if not self.incremental:
@@ -364,6 +364,11 @@ class Planner:
             edge_attr, base = self._base(model, snapshot, paths[0])
             graph = GraphFeatures(node_x=node_x, edge_index=self.features.edge_index, edge_attr=edge_attr)
             return model.qnet.score_incremental(graph, masks, base, candidate_x=candidate_x).tolist()
+
+    def candidate_x(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float) -> torch.Tensor:
+        """The candidate features ``model`` reads: their immediate rewards under its own weights and h_v."""
+        rewards = candidate_rewards(model.reward_weights, self.network, snapshot, paths, ideal_time=ideal_time, preference=model.preference)
+        return candidate_features(paths, ideal_time, len(paths), rewards)
 
     def plan_from_edge(
         self,
@@ -446,7 +451,7 @@ class Planner:
                     edge_attr=edge_attr,
                 )
                 masks, valid = candidate_masks(paths, net.num_edges, len(paths))
-                candidate_x = candidate_features(paths, self.generator.ideal_time(source, destination), len(paths))
+                candidate_x = self.candidate_x(model, snapshot, paths, self.generator.ideal_time(source, destination))
                 with torch.inference_mode():
                     full = model.qnet(graph, masks, valid, candidate_x=candidate_x)
                     incremental = model.qnet.score_incremental(graph, masks, valid=valid, candidate_x=candidate_x)

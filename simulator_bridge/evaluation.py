@@ -1,8 +1,9 @@
 """`edgeroute evaluate`: every policy answers the same requests, in the paper's test periods.
 
 For each period and seed, each policy runs one episode of ``RouteEnv`` from the same saved SUMO
-state with the same seed, so it meets the same background traffic and the same requests (the
-requests are drawn on free-flow times, independent of earlier choices). After the last request
+state with the same seed, SUMO's random generators included, so it meets the same background
+traffic and the same requests (the requests are drawn on free-flow times, independent of earlier
+choices): two evaluations of the same bundles give the same report. After the last request
 the simulation runs on until the routed vehicles arrive, which gives their realized travel time.
 
 Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
@@ -37,7 +38,7 @@ from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
 from models.qnet import QNetConfig, RouteQNetwork
-from models.rewards import RewardWeights, edge_satisfaction, route_reward, route_reward_from_snapshot, time_reward
+from models.rewards import RewardWeights, candidate_rewards, edge_satisfaction, route_reward, route_reward_from_snapshot, time_reward
 from models.snapshot import SIGNAL_RED, Snapshot
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
@@ -70,12 +71,7 @@ def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | 
     """Best of the K candidates by the immediate reward the model is trained on: what learning must beat."""
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
-        totals = [
-            route_reward_from_snapshot(
-                weights, env.network, req.snapshot, c.edges, ideal_time=req.ideal_time, actual_time=c.actual_time, preference=preference
-            ).total
-            for c in req.candidates
-        ]
+        totals = candidate_rewards(weights, env.network, req.snapshot, req.candidates, ideal_time=req.ideal_time, preference=preference)
         return req.candidates[int(np.argmax(totals))]
 
     return Policy(name, choose, preference=preference)
@@ -87,19 +83,31 @@ def _qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
     return net.eval()
 
 
-def model_policy(bundle: LoadedBundle) -> Policy:
+def _bundle_preference(bundle: LoadedBundle) -> PreferenceVector | None:
     manifest = bundle.manifest
+    return PreferenceVector(**manifest.attribute_vector, priorities=tuple(manifest.priorities)) if manifest.attribute_vector else None
+
+
+def _model_candidate_x(
+    bundle: LoadedBundle, net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int
+) -> torch.Tensor:
+    """The candidate features as the bundle's model reads them: immediate rewards under its own weights."""
+    weights = RewardWeights.from_dict(bundle.manifest.reward_weights.model_dump())
+    rewards = candidate_rewards(weights, net, snapshot, paths, ideal_time=ideal_time, preference=_bundle_preference(bundle))
+    return candidate_features(paths, ideal_time, k, rewards)
+
+
+def model_policy(bundle: LoadedBundle) -> Policy:
     net = _qnet_of(bundle)
-    preference = None
-    if manifest.attribute_vector:
-        preference = PreferenceVector(**manifest.attribute_vector, priorities=tuple(manifest.priorities))
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
+        # The env's observation carries rewards under the env's weights; this model reads its own.
+        candidate_x = _model_candidate_x(bundle, env.network, req.snapshot, req.candidates, req.ideal_time, req.observation.masks.shape[0])
         with torch.no_grad():
-            q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=req.observation.candidate_x)
+            q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=candidate_x)
         return req.candidates[int(torch.argmax(q))]
 
-    return Policy(manifest.id, choose, preference=preference, bundle=manifest.ref)
+    return Policy(bundle.manifest.id, choose, preference=_bundle_preference(bundle), bundle=bundle.manifest.ref)
 
 
 @dataclass
@@ -276,11 +284,7 @@ def evaluate(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    preferences = {
-        b.manifest.id: PreferenceVector(**b.manifest.attribute_vector, priorities=tuple(b.manifest.priorities))
-        for b in bundles
-        if b.manifest.attribute_vector
-    }
+    preferences = {b.manifest.id: pref for b in bundles if (pref := _bundle_preference(b)) is not None}
     policies = [shortest_distance_policy(), fastest_policy(), greedy_reward_policy(RewardWeights.GENERIC)]
     policies += [model_policy(b) for b in bundles]
     policies += [
@@ -534,7 +538,7 @@ def signal_route_map(
     def choose(snapshot: Snapshot, source: int, destination: int) -> CandidatePath:
         paths = generator.candidates(source, destination, snapshot, k)
         masks, valid = candidate_masks(paths, net.num_edges, k)
-        candidate_x = candidate_features(paths, generator.ideal_time(source, destination), k)
+        candidate_x = _model_candidate_x(bundle, net, snapshot, paths, generator.ideal_time(source, destination), k)
         with torch.no_grad():
             q = qnet(features.build(snapshot, source, destination), masks, valid, candidate_x=candidate_x)
         return paths[int(torch.argmax(q[: len(paths)]))]

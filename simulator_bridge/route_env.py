@@ -39,7 +39,7 @@ from models.errors import UnreachableError
 from models.features import FeatureBuilder, candidate_features, candidate_masks
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector
-from models.rewards import RewardBreakdown, RewardWeights, route_reward_from_snapshot
+from models.rewards import RewardBreakdown, RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
 from simulator_bridge.scenario import Scenario
@@ -207,7 +207,12 @@ class RouteEnv(gym.Env):
             graph=self.features.build(snapshot, source, destination),
             masks=masks,
             valid=valid,
-            candidate_x=candidate_features(candidates, ideal_time, self.config.k),
+            candidate_x=candidate_features(
+                candidates,
+                ideal_time,
+                self.config.k,
+                candidate_rewards(self.weights, self.network, snapshot, candidates, ideal_time=ideal_time, preference=self.preference),
+            ),
         )
         features_s = time.perf_counter() - started - candidates_s
         vehicle_id = f"routed.{self._episode}.{self._served}"

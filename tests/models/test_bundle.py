@@ -361,8 +361,8 @@ def test_rejects_a_feature_spec_mismatch() -> None:
 def test_a_bundle_of_an_older_feature_spec_is_told_to_retrain_not_shown_a_shape_error() -> None:
     # A spec-2 bundle: no candidate features, so its head is 3 columns narrower than this code's.
     old_spec = {key: value for key, value in feature_spec().items() if key != "candidate"} | {"version": 2}
-    old_arch = {key: value for key, value in ARCH.to_dict().items() if key != "candidate_features"}
-    old_weights = RouteQNetwork(QNetConfig(**old_arch, candidate_features=0)).state_dict()
+    old_arch = {key: value for key, value in ARCH.to_dict().items() if key not in ("candidate_features", "q_adds_immediate_reward")}
+    old_weights = RouteQNetwork(QNetConfig(**old_arch, candidate_features=0, q_adds_immediate_reward=False)).state_dict()
     doc = manifest_doc(architecture=old_arch, feature_spec=old_spec)
     rejects(bundle_bytes(doc=doc, weights=old_weights), r"shape", expected_fingerprint=FINGERPRINT)
     rejects(bundle_bytes(doc=doc, weights=old_weights),

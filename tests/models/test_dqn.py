@@ -93,6 +93,16 @@ def bandit_observation(builder: FeatureBuilder, rng: np.random.Generator, num_va
     return RouteObservation(graph=graph, masks=masks, valid=valid, candidate_x=candidate_x), marked_candidate
 
 
+def net_with_random_head(seed: int) -> RouteQNetwork:
+    """A default network whose head's last layer, zero in a fresh network, is random: its Q-values
+    then depend on the graph, not only on the immediate reward."""
+    torch.manual_seed(seed)
+    net = RouteQNetwork()
+    with torch.no_grad():
+        net.head[-1].weight.normal_(0.0, 0.3)
+    return net
+
+
 def random_graph(gen: torch.Generator, num_nodes: int, num_edges: int) -> GraphFeatures:
     node_x = torch.rand((num_nodes, NUM_NODE_FEATURES), generator=gen)
     node_x[:, list(REQUEST_NODE_COLUMNS)] = 0.0
@@ -115,15 +125,14 @@ def favour_padding_rows(net: RouteQNetwork) -> None:
         net.head[0].weight[:, :hidden] = 0.0
         net.head[0].weight[:, hidden:] = net.head[0].weight[:, hidden:].abs()
         net.head[0].bias.zero_()
-        net.head[2].weight.copy_(-net.head[2].weight.abs())
+        net.head[2].weight.fill_(-1.0)  # a fresh head's last layer is zero
 
 
 # ---- forward_batch --------------------------------------------------------------------------
 
 
 def test_forward_batch_equals_per_item_forward() -> None:
-    torch.manual_seed(3)
-    net = RouteQNetwork()
+    net = net_with_random_head(3)
     gen = torch.Generator().manual_seed(5)
     graphs, masks, valid = [], [], []
     cx = torch.rand((6, K, NUM_CANDIDATE_FEATURES), generator=gen)
@@ -147,8 +156,7 @@ def test_forward_batch_equals_per_item_forward() -> None:
 
 
 def test_forward_batch_on_feature_builder_graphs(builder: FeatureBuilder) -> None:
-    torch.manual_seed(0)
-    net = RouteQNetwork()
+    net = net_with_random_head(0)
     rng = np.random.default_rng(0)
     observations = [bandit_observation(builder, rng, num_valid=3)[0] for _ in range(5)]
     batched = net.forward_batch([o.graph for o in observations], torch.stack([o.masks for o in observations]),
@@ -343,9 +351,9 @@ def test_replay_buffer_round_trips_a_transition(builder: FeatureBuilder) -> None
     assert batch.rewards.tolist() == [0.75] * 3
     assert batch.dones.tolist() == [0.0] * 3
     # Per slot: 2 observations x (16 nodes x 2 request flags x 4 B + 48 roads x 12 x 4 B + 4 x 48 masks
-    # + 4 valid + 4 candidates x 3 features x 4 B), plus action 8 B + reward 4 B + done 4 B
-    # = 2 x (128 + 2304 + 192 + 4 + 48) + 16 = 5368 B.
-    assert buffer.nbytes == 4 * 5368
+    # + 4 valid + 4 candidates x 4 features x 4 B), plus action 8 B + reward 4 B + done 4 B
+    # = 2 x (128 + 2304 + 192 + 4 + 64) + 16 = 5400 B.
+    assert buffer.nbytes == 4 * 5400
 
 
 def test_replay_buffer_wraps_around_and_samples_filled_slots_only(builder: FeatureBuilder) -> None:
@@ -402,7 +410,7 @@ def test_replay_buffer_rejects_bad_transitions(builder: FeatureBuilder) -> None:
         buffer.add(obs, 0, 0.0, RouteObservation(changed, obs.masks, obs.valid, obs.candidate_x), False)
     with pytest.raises(ValueError, match="only 0 and 1"):
         buffer.add(obs, 0, 0.0, RouteObservation(obs.graph, obs.masks * 0.5, obs.valid, obs.candidate_x), False)
-    with pytest.raises(ValueError, match="0 candidate features but the buffer's first transition had 3"):
+    with pytest.raises(ValueError, match="0 candidate features but the buffer's first transition had 4"):
         buffer.add(obs, 0, 0.0, RouteObservation(obs.graph, obs.masks, obs.valid), False)
 
 

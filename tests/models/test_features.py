@@ -16,6 +16,7 @@ import torch
 from models.features import (
     EDGE_FEATURE_NAMES,
     FEATURE_SPEC_VERSION,
+    IMMEDIATE_REWARD_COLUMN,
     NODE_FEATURE_NAMES,
     NUM_EDGE_FEATURES,
     NUM_NODE_FEATURES,
@@ -216,17 +217,23 @@ def test_candidate_features_by_hand() -> None:
     a = SimpleNamespace(actual_time=150.0, ideal_time=110.0, signal_wait=30.0)
     b = SimpleNamespace(actual_time=500.0, ideal_time=100.0, signal_wait=0.0)
     c = SimpleNamespace(actual_time=90.0, ideal_time=95.0, signal_wait=0.0)
-    got = candidate_features([a, b, c], ideal_time=100.0, k=4)
-    want = torch.tensor([[0.5 / 3, 0.1 / 3, 0.2], [1.0, 0.0, 0.0], [0.1 / 3, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    # The immediate rewards are the caller's, copied into the last column.
+    got = candidate_features([a, b, c], ideal_time=100.0, k=4, immediate_rewards=[0.6, 0.2, 0.9])
+    want = torch.tensor([[0.5 / 3, 0.1 / 3, 0.2, 0.6], [1.0, 0.0, 0.0, 0.2], [0.1 / 3, 0.0, 0.0, 0.9], [0.0, 0.0, 0.0, 0.0]])
     torch.testing.assert_close(got, want)
     assert feature_spec()["candidate"][0]["name"] == "time_excess"
+    assert feature_spec()["candidate"][IMMEDIATE_REWARD_COLUMN]["name"] == "immediate_reward"
 
 
 def test_candidate_features_reject_bad_times() -> None:
     good = SimpleNamespace(actual_time=150.0, ideal_time=110.0, signal_wait=30.0)
     with pytest.raises(ValueError, match="ideal time must be a positive number of seconds, got 0.0.*CandidateGenerator.ideal_time"):
-        candidate_features([good], ideal_time=0.0, k=2)
+        candidate_features([good], ideal_time=0.0, k=2, immediate_rewards=[0.5])
     with pytest.raises(ValueError, match="candidate 0 has times Ta=nan"):
-        candidate_features([SimpleNamespace(actual_time=float("nan"), ideal_time=1.0, signal_wait=0.0)], ideal_time=1.0, k=2)
+        candidate_features([SimpleNamespace(actual_time=float("nan"), ideal_time=1.0, signal_wait=0.0)], ideal_time=1.0, k=2, immediate_rewards=[0.5])
     with pytest.raises(ValueError, match="at most k=1"):
-        candidate_features([good, good], ideal_time=100.0, k=1)
+        candidate_features([good, good], ideal_time=100.0, k=1, immediate_rewards=[0.5, 0.5])
+    with pytest.raises(ValueError, match="got 1 immediate rewards for 2 candidates.*candidate_rewards"):
+        candidate_features([good, good], ideal_time=100.0, k=2, immediate_rewards=[0.5])
+    with pytest.raises(ValueError, match=r"immediate rewards must lie in \[0, 1\], got \[1.5\]"):
+        candidate_features([good], ideal_time=100.0, k=2, immediate_rewards=[1.5])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from models.features import (
+    IMMEDIATE_REWARD_COLUMN,
     NUM_CANDIDATE_FEATURES,
     NUM_EDGE_FEATURES,
     NUM_NODE_FEATURES,
@@ -94,10 +96,13 @@ def _candidate_paths(num_nodes: int, edge_index: np.ndarray, k: int, rng: np.ran
 def _net(num_layers: int, seed: int) -> RouteQNetwork:
     torch.manual_seed(seed)
     net = RouteQNetwork(QNetConfig(num_layers=num_layers, hidden_size=32, head_hidden=32)).eval()
-    # Random, non-zero ε so that the self term matters too.
+    # Random, non-zero ε so that the self term matters too; a random last head layer, which a
+    # fresh network starts at zero, so that the Q-values are more than the immediate reward.
     with torch.no_grad():
         for conv in net.convs:
             conv.eps.fill_(float(torch.rand(1)) - 0.5)
+        net.head[-1].weight.normal_(0.0, 0.3)
+        net.head[-1].bias.normal_(0.0, 0.3)
     return net
 
 
@@ -223,9 +228,9 @@ def test_wrong_inputs_say_how_to_fix() -> None:
     net = _net(2, 0)
     graph = _random_graph(10, 20, gen)
     masks = torch.zeros((2, 20))
-    with pytest.raises(ValueError, match=r"reads 3 candidate features \(time_excess.*models.features.candidate_features"):
+    with pytest.raises(ValueError, match=r"reads 4 candidate features \(time_excess.*immediate_reward\).*models.features.candidate_features"):
         net(graph, masks)
-    with pytest.raises(ValueError, match=r"candidate_x has shape \(3, 3\).*\(K, F_c\) = \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"candidate_x has shape \(3, 3\).*\(K, F_c\) = \(2, 4\)"):
         net(graph, masks, candidate_x=torch.zeros((3, 3)))
     with pytest.raises(ValueError, match=r"candidate_x must be \(B, K, F_c\) with B = 1"):
         net.forward_batch([graph], masks[None], candidate_x=torch.zeros((2, 3)))
@@ -265,10 +270,31 @@ def test_candidate_features_steer_the_q_values_and_can_be_left_out() -> None:
     assert not torch.allclose(q, q_other), "the head must read candidate_x"
 
     torch.manual_seed(0)
-    without = RouteQNetwork(QNetConfig(hidden_size=16, head_hidden=16, num_layers=2, candidate_features=0)).eval()
+    without = RouteQNetwork(QNetConfig(hidden_size=16, head_hidden=16, num_layers=2, candidate_features=0, q_adds_immediate_reward=False)).eval()
     with torch.no_grad():
         plain = without(graph, masks)
         incremental = without.score_incremental(graph, masks)
     torch.testing.assert_close(incremental, plain, atol=TOLERANCE, rtol=0)
     with pytest.raises(ValueError, match="candidate_features must be a non-negative integer"):
         QNetConfig(candidate_features=-1)
+    with pytest.raises(ValueError, match="reads candidate feature column 3 .*set q_adds_immediate_reward=False"):
+        QNetConfig(candidate_features=0)
+
+
+def test_q_is_the_immediate_reward_plus_the_head_and_a_fresh_network_is_greedy() -> None:
+    gen = torch.Generator().manual_seed(4)
+    graph = _random_graph(30, 60, gen)
+    masks = (torch.rand((3, 60), generator=gen) < 0.2).float()
+    cx = _candidate_x(3, gen)
+    immediate = cx[:, IMMEDIATE_REWARD_COLUMN]
+    torch.manual_seed(1)
+    fresh = RouteQNetwork(QNetConfig(hidden_size=16, head_hidden=16, num_layers=2)).eval()
+    with torch.no_grad():
+        # The head's last layer starts at zero: Q is the immediate reward, so argmax is greedy's.
+        torch.testing.assert_close(fresh(graph, masks, candidate_x=cx), immediate, atol=0, rtol=0)
+        trained = _net(2, 6)
+        head_only = RouteQNetwork(replace(trained.config, q_adds_immediate_reward=False)).eval()
+        head_only.load_state_dict(trained.state_dict())
+        torch.testing.assert_close(trained(graph, masks, candidate_x=cx) - head_only(graph, masks, candidate_x=cx), immediate,
+                                   atol=1e-6, rtol=0)
+        assert not torch.allclose(head_only(graph, masks, candidate_x=cx), torch.zeros(3))

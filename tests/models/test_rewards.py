@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,6 +17,7 @@ from models.preferences import DPM_V1, PreferenceVector
 from models.rewards import (
     RewardBreakdown,
     RewardWeights,
+    candidate_rewards,
     edge_satisfaction,
     flow_reward,
     mean_priority_match,
@@ -92,6 +94,7 @@ def test_time_reward_by_hand() -> None:
     assert time_reward(100.0, 50.0) == pytest.approx(1 - ERF_HALF)
     # |100 - 300| / 100 = 2 -> 1 - erf(2) = 1 - 0.995322265 = 0.004677735
     assert time_reward(100.0, 300.0) == pytest.approx(0.004677735, abs=1e-9)
+    assert time_reward(100.0, float("inf")) == 0.0  # 1 - erf(inf)
     with pytest.raises(ValueError, match="ideal time must be a positive"):
         time_reward(0.0, 10.0)
     with pytest.raises(ValueError, match="ideal time must be a positive"):
@@ -175,3 +178,18 @@ def test_route_reward_from_snapshot(tmp_path: Path) -> None:
     assert got.total == pytest.approx(0.6 * 11 / 12 + 0.3 * (1 - ERF_HALF) + 0.1 * (1 - 0.5 / net.num_edges))
     with pytest.raises(ValueError, match="route edge indices"):
         route_reward_from_snapshot(RewardWeights.GENERIC, net, snap, np.array([net.num_edges]), ideal_time=1.0, actual_time=1.0)
+
+    # candidate_rewards scores each candidate of a request the same way. The second candidate
+    # avoids the busy edge (r_p = 1) and takes Ta = 100 s (r_t = 1); the third is behind a
+    # standing queue (Ta = inf, r_t = 0).
+    candidates = [
+        SimpleNamespace(edges=np.array([0, 1]), actual_time=150.0),
+        SimpleNamespace(edges=np.array([0]), actual_time=100.0),
+        SimpleNamespace(edges=np.array([0]), actual_time=float("inf")),
+    ]
+    r_f = 1 - 0.5 / net.num_edges
+    totals = candidate_rewards(RewardWeights.PREFERENCE, net, snap, candidates, ideal_time=100.0, preference=DPM_V1)
+    assert totals == pytest.approx([got.total, 0.6 + 0.3 + 0.1 * r_f, 0.6 + 0.1 * r_f])
+    assert candidate_rewards(RewardWeights.GENERIC, net, snap, candidates[1:2], ideal_time=100.0) == pytest.approx([0.7 + 0.3 * r_f])
+    with pytest.raises(ValueError, match="route edge indices"):
+        candidate_rewards(RewardWeights.GENERIC, net, snap, [SimpleNamespace(edges=np.array([-1]), actual_time=1.0)], ideal_time=1.0)

@@ -20,7 +20,7 @@ from models.network import JUNCTION_SIMPLE, ROAD_STRAIGHT, RoadNetwork
 from models.paths import edge_costs
 from models.preferences import DPM_V1, DPM_V2, PreferenceVector
 from models.qnet import QNetConfig, RouteQNetwork
-from models.rewards import RewardWeights
+from models.rewards import RewardWeights, candidate_rewards
 from models.snapshot import SIGNAL_RED, Snapshot
 from service.planner import ActiveModel, ModelSet, Planner, RoutePlan
 from simulator_bridge.scenario import Scenario
@@ -130,7 +130,9 @@ def full_q_values(planner: Planner, model: ActiveModel, plan: RoutePlan, snapsho
     graph = planner.features.build(snapshot, source, destination)
     masks, _ = candidate_masks(candidate_edges, network.num_edges, len(candidate_edges))
     paths = [planner.generator.path_from_edges(edges, snapshot) for edges in candidate_edges]
-    candidate_x = candidate_features(paths, planner.generator.ideal_time(source, destination), len(paths))
+    ideal_time = planner.generator.ideal_time(source, destination)
+    rewards = candidate_rewards(model.reward_weights, network, snapshot, paths, ideal_time=ideal_time, preference=model.preference)
+    candidate_x = candidate_features(paths, ideal_time, len(paths), rewards)
     with torch.inference_mode():
         return model.qnet(graph, masks, candidate_x=candidate_x).tolist()
 

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from models.bundle import load_bundle
+from models.features import IMMEDIATE_REWARD_COLUMN
 from models.preferences import DPM_V1
 from models.rewards import RewardWeights, route_reward_from_snapshot, time_reward
 from simulator_bridge.route_env import EnvConfig, RouteEnv
@@ -48,6 +49,8 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
                 RewardWeights.GENERIC, env.network, request.snapshot, chosen.edges,
                 ideal_time=request.ideal_time, actual_time=chosen.actual_time,
             )  # fmt: skip
+            # The head reads each candidate's immediate reward: the one the step pays.
+            assert float(request.observation.candidate_x[len(request.candidates) - 1, IMMEDIATE_REWARD_COLUMN]) == pytest.approx(expected.total)
             obs, reward, done, truncated, info = env.step(len(request.candidates) - 1)
             assert reward == pytest.approx(expected.total)
             assert 0.0 <= reward <= 1.0 and not truncated
