@@ -302,7 +302,9 @@ def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int, imm
             f"the request's ideal time must be a positive number of seconds, got {ideal_time!r}; "
             "take it from CandidateGenerator.ideal_time(source, destination)"
         )
-    out = torch.zeros((k, NUM_CANDIDATE_FEATURES), dtype=torch.float32)
+    # Rows are built as Python lists and converted once: item-by-item tensor writes cost about as
+    # much as the rest of a request's candidate features.
+    rows = [[0.0] * NUM_CANDIDATE_FEATURES for _ in range(k)]
     for row, path in enumerate(candidates):
         actual, route_ideal, wait = float(path.actual_time), float(path.ideal_time), float(path.signal_wait)
         # Ta may be +inf behind a standing queue of unsmoothed travel times; the ratios then clip to their top.
@@ -311,8 +313,9 @@ def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int, imm
                 f"candidate {row} has times Ta={actual!r}, Ti(route)={route_ideal!r}, wait={wait!r}; "
                 "Ta must be positive and the others finite (build candidates with CandidateGenerator)"
             )
-        out[row, 0] = min(abs(actual - ideal_time) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
-        out[row, 1] = min(max(route_ideal - ideal_time, 0.0) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
-        out[row, 2] = min(max(wait / actual, 0.0), 1.0)
-        out[row, IMMEDIATE_REWARD_COLUMN] = float(immediate_rewards[row])
-    return out
+        values = rows[row]
+        values[0] = min(abs(actual - ideal_time) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
+        values[1] = min(max(route_ideal - ideal_time, 0.0) / ideal_time, CANDIDATE_RATIO_MAX) / CANDIDATE_RATIO_MAX
+        values[2] = min(max(wait / actual, 0.0), 1.0)
+        values[IMMEDIATE_REWARD_COLUMN] = float(immediate_rewards[row])
+    return torch.tensor(rows, dtype=torch.float32)

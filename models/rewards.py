@@ -238,20 +238,27 @@ def candidate_rewards(
     preference: PreferenceVector | None = None,
 ) -> list[float]:
     """The total reward r of each candidate (``CandidatePath``: ``edges``, ``actual_time``) of one
-    request, as ``route_reward_from_snapshot`` gives it; the snapshot's edge codes are read once."""
-    codes = edge_attribute_codes(network, snapshot) if preference is not None else None
-    totals = []
-    for path in candidates:
-        edges = np.asarray(path.edges, dtype=np.int64)
-        if edges.size and (edges.min() < 0 or edges.max() >= network.num_edges):
+    request, as ``route_reward_from_snapshot`` gives it.
+
+    It runs on every scored request, so the shared parts are computed once: r_f (the same for
+    every candidate) and S_e over all the candidates' edges in one vectorised pass.
+    """
+    if preference is None and weights.satisfaction > 0:
+        raise ValueError(f"satisfaction weight is {weights.satisfaction} but no preference vector was given")
+    routes = [np.asarray(path.edges, dtype=np.int64) for path in candidates]
+    for edges in routes:
+        if edges.size == 0:
+            raise ValueError("satisfaction of an empty route is undefined; a route needs at least one edge")
+        if edges.min() < 0 or edges.max() >= network.num_edges:
             raise ValueError(f"route edge indices must be in 0..{network.num_edges - 1}")
-        reward = route_reward(
-            weights,
-            ideal_time=ideal_time,
-            actual_time=float(path.actual_time),
-            occupancy=snapshot.occupancy,
-            preference=preference,
-            route_edge_codes=None if codes is None else codes[edges],
-        )
-        totals.append(reward.total)
-    return totals
+    r_f = flow_reward(snapshot.occupancy)
+    r_p = [0.0] * len(routes)
+    if preference is not None and routes:
+        all_edges = np.concatenate(routes)
+        s_e = edge_satisfaction(preference, edge_attribute_codes(network, snapshot)[all_edges])
+        starts = np.cumsum([0] + [len(edges) for edges in routes[:-1]])
+        r_p = (np.add.reduceat(s_e, starts) / [len(edges) for edges in routes]).tolist()
+    return [
+        weights.time * time_reward(ideal_time, float(path.actual_time)) + weights.flow * r_f + weights.satisfaction * satisfaction
+        for path, satisfaction in zip(candidates, r_p)
+    ]

@@ -193,3 +193,15 @@ def test_route_reward_from_snapshot(tmp_path: Path) -> None:
     assert candidate_rewards(RewardWeights.GENERIC, net, snap, candidates[1:2], ideal_time=100.0) == pytest.approx([0.7 + 0.3 * r_f])
     with pytest.raises(ValueError, match="route edge indices"):
         candidate_rewards(RewardWeights.GENERIC, net, snap, [SimpleNamespace(edges=np.array([-1]), actual_time=1.0)], ideal_time=1.0)
+    with pytest.raises(ValueError, match="no preference vector"):
+        candidate_rewards(RewardWeights.PREFERENCE, net, snap, candidates[:1], ideal_time=100.0)
+    # The vectorised pass over all candidates' edges equals scoring each route on its own.
+    rng = np.random.default_rng(0)
+    busy = dataclasses.replace(snap, occupancy=rng.uniform(0.0, 0.6, net.num_edges))
+    routes = [SimpleNamespace(edges=rng.choice(net.num_edges, size=int(n), replace=False), actual_time=float(t))
+              for n, t in zip(rng.integers(1, 8, 6), rng.uniform(60.0, 400.0, 6))]  # fmt: skip
+    one_by_one = [
+        route_reward_from_snapshot(RewardWeights.PREFERENCE, net, busy, r.edges, ideal_time=90.0, actual_time=r.actual_time, preference=DPM_V1).total
+        for r in routes
+    ]
+    assert candidate_rewards(RewardWeights.PREFERENCE, net, busy, routes, ideal_time=90.0, preference=DPM_V1) == pytest.approx(one_by_one, abs=1e-12)
