@@ -10,7 +10,9 @@ them). Without the full-map folder, its road network alone is converted from
 ../shared/data/lust with the scenario builder's netconvert options (a few seconds; the demand,
 which takes the scenario build minutes, is not needed here). ``--net`` adds any other net file. The model is an untrained RouteQNetwork of the default
 training architecture (QNetConfig(hidden_size=32, head_hidden=32), three GIN-E layers; seed 0) as a
-generic bundle: weights do not change the work an inference does.
+generic bundle: weights do not change the work an inference does. A preference bundle's immediate
+rewards also score driver satisfaction over the candidates' edges, about 0.12 ms more per request
+on the crop (36 against 154 us for the candidate features, measured in-process).
 
 Each network is timed on one synthetic congested snapshot (bench/paths.py's: travel times 1-3x
 free flow, half the lights red): the service plans many requests per snapshot, so the base pass is
