@@ -88,21 +88,26 @@ def _bundle_preference(bundle: LoadedBundle) -> PreferenceVector | None:
     return PreferenceVector(**manifest.attribute_vector, priorities=tuple(manifest.priorities)) if manifest.attribute_vector else None
 
 
-def _model_candidate_x(
-    bundle: LoadedBundle, net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int
-) -> torch.Tensor:
-    """The candidate features as the bundle's model reads them: immediate rewards under its own weights."""
+def _candidate_x_builder(bundle: LoadedBundle) -> Callable[[RoadNetwork, Snapshot, list[CandidatePath], float, int], torch.Tensor]:
+    """``build(net, snapshot, paths, ideal_time, k)``: the candidate features as the bundle's model
+    reads them, with the immediate rewards under its own weights and attribute vector."""
     weights = RewardWeights.from_dict(bundle.manifest.reward_weights.model_dump())
-    rewards = candidate_rewards(weights, net, snapshot, paths, ideal_time=ideal_time, preference=_bundle_preference(bundle))
-    return candidate_features(paths, ideal_time, k, rewards)
+    preference = _bundle_preference(bundle)
+
+    def build(net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int) -> torch.Tensor:
+        rewards = candidate_rewards(weights, net, snapshot, paths, ideal_time=ideal_time, preference=preference)
+        return candidate_features(paths, ideal_time, k, rewards)
+
+    return build
 
 
 def model_policy(bundle: LoadedBundle) -> Policy:
     net = _qnet_of(bundle)
+    model_candidate_x = _candidate_x_builder(bundle)
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
         # The env's observation carries rewards under the env's weights; this model reads its own.
-        candidate_x = _model_candidate_x(bundle, env.network, req.snapshot, req.candidates, req.ideal_time, req.observation.masks.shape[0])
+        candidate_x = model_candidate_x(env.network, req.snapshot, req.candidates, req.ideal_time, req.observation.masks.shape[0])
         with torch.no_grad():
             q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=candidate_x)
         return req.candidates[int(torch.argmax(q))]
@@ -533,12 +538,13 @@ def signal_route_map(
     net = scenario.network
     qnet = _qnet_of(bundle)
     generator, features = CandidateGenerator(net), FeatureBuilder(net)
+    model_candidate_x = _candidate_x_builder(bundle)
     free = Snapshot.free_flow(net)
 
     def choose(snapshot: Snapshot, source: int, destination: int) -> CandidatePath:
         paths = generator.candidates(source, destination, snapshot, k)
         masks, valid = candidate_masks(paths, net.num_edges, k)
-        candidate_x = _model_candidate_x(bundle, net, snapshot, paths, generator.ideal_time(source, destination), k)
+        candidate_x = model_candidate_x(net, snapshot, paths, generator.ideal_time(source, destination), k)
         with torch.no_grad():
             q = qnet(features.build(snapshot, source, destination), masks, valid, candidate_x=candidate_x)
         return paths[int(torch.argmax(q[: len(paths)]))]
