@@ -15,7 +15,9 @@ same for every route of a request, so |Ta âˆ’ Ti| is least for it wherever Ta â‰
 path's improvement over shortest distance is the bound on that goal.
 
 Policies: shortest distance, fastest by estimated time (Ta), greedy best-of-K by immediate
-reward, the generic model, and each preference model.
+reward, the generic model, and each preference model. For each preference model, also greedy
+best-of-K under its weights, and the most satisfying of the K candidates (r_p alone), which bounds
+the satisfaction gain in the same way as the fastest path bounds the time goal.
 """
 
 from __future__ import annotations
@@ -75,6 +77,12 @@ def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | 
         return req.candidates[int(np.argmax(totals))]
 
     return Policy(name, choose, preference=preference)
+
+
+def most_satisfying_policy(preference: PreferenceVector, name: str) -> Policy:
+    """The candidate with the highest r_p under ``preference``, whatever its time: the most
+    satisfaction any policy that chooses among the same K candidates can reach."""
+    return greedy_reward_policy(RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), preference, name=f"most-satisfying[{name}]")
 
 
 def _qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
@@ -229,6 +237,7 @@ def _versus_greedy(records: list[RequestRecord], preferences: dict[str, Preferen
             out[name] = {"baseline": baseline} | paired_difference(
                 [reward(a) for a, _ in matched], [reward(b) for _, b in matched], [a.seed for a, _ in matched]
             )
+            out[name]["other_route_share"] = sum(a.edges != b.edges for a, b in matched) / len(matched)
     return out
 
 
@@ -295,6 +304,7 @@ def evaluate(
     policies += [
         greedy_reward_policy(RewardWeights.PREFERENCE, pref, name=f"greedy-best-of-k[{name}]") for name, pref in preferences.items()
     ]
+    policies += [most_satisfying_policy(pref, name) for name, pref in preferences.items()]
     report: dict[str, object] = {
         "scenario": scenario.root.name,
         "fingerprint": scenario.network.fingerprint,
@@ -390,7 +400,9 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             if not (model and generic):
                 continue
             gain = model["satisfaction_improvement_vs_generic"][name]
-            check(period, f"{name}: satisfaction gain over generic", gain, f">= {margin:.0%} (paper)", gain >= margin)
+            ceiling = stats.get(f"most-satisfying[{name}]")
+            reachable = f"; most satisfying of the K candidates, the bound: {ceiling['satisfaction_improvement_vs_generic'][name]:.0%}" if ceiling else ""
+            check(period, f"{name}: satisfaction gain over generic", gain, f">= {margin:.0%} (paper{reachable})", gain >= margin)
             ratio = model["realized_time_mean_s"] / generic["realized_time_mean_s"] - 1.0
             check(period, f"{name}: realized travel time against generic", ratio, f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%}", ratio <= REALIZED_WITHIN_OF_GENERIC)
         greedy = stats.get("greedy-best-of-k")
@@ -416,6 +428,8 @@ def _paired_note(stats: dict[str, object]) -> str:
     if paired["ci95"]:  # type: ignore[index]
         low, high = paired["ci95"]  # type: ignore[index]
         note += f", 95 % CI [{low:+.4f}, {high:+.4f}] over {paired['episodes']} episodes"  # type: ignore[index]
+    if "other_route_share" in paired:  # type: ignore[operator]
+        note += f"; another route than greedy's on {paired['other_route_share']:.1%} of requests"  # type: ignore[index]
     return note
 
 

@@ -50,6 +50,8 @@ def report() -> dict[str, Any]:
                                                reward_pref={"dpm-v1": 0.69, "dpm-v2": 0.60}),
             "greedy-best-of-k[dpm-v2]": policy(0.8, 0.4, 150.0, {"dpm-v1": 0.5, "dpm-v2": 0.74}, {"dpm-v1": 0.0, "dpm-v2": 0.06},
                                                reward_pref={"dpm-v1": 0.55, "dpm-v2": 0.72}),
+            # the most satisfying candidate: 0.625 / 0.5 - 1 = +25 % for dpm-v1
+            "most-satisfying[dpm-v1]": policy(0.7, 0.3, 170.0, {"dpm-v1": 0.625, "dpm-v2": 0.7}, {"dpm-v1": 0.25, "dpm-v2": 0.0}),
         }},
     }  # fmt: skip
 
@@ -74,6 +76,9 @@ def test_goal_checks_on_worked_numbers() -> None:
         assert checks[goal]["met"] is met, goal
     # The fastest path minimises Ta, so its gain is the most any policy can reach: the bound says so.
     assert checks["generic: mean |Ta-Ti| better than shortest distance"]["bound"] == ">= 46% (fastest path, the bound: 55%)"
+    # Likewise the most satisfying of the K candidates bounds a preference model's gain; dpm-v2 has no such row.
+    assert checks["dpm-v1: satisfaction gain over generic"]["bound"] == ">= 17% (paper; most satisfying of the K candidates, the bound: 25%)"
+    assert checks["dpm-v2: satisfaction gain over generic"]["bound"] == ">= 7% (paper)"
     # Without a paired comparison in the report, the bound is greedy's mean alone.
     assert checks["generic: mean reward (generic weights) at least greedy best-of-K's"]["bound"] == ">= 0.860"
 
@@ -95,15 +100,15 @@ def test_paired_difference_on_worked_numbers() -> None:
 
 
 def test_summary_pairs_each_model_with_its_greedy_request_by_request() -> None:
-    def record(policy: str, seed: int, index: int, generic: float, pref: float) -> RequestRecord:
+    def record(policy: str, seed: int, index: int, generic: float, pref: float, edges: tuple[int, ...] = (0, 1)) -> RequestRecord:
         return RequestRecord(policy, "afternoon", seed, f"v{index}", 0, 1, 10.0, 12.0, 100.0, 10.0, generic, 1.0,
                              satisfaction={"dpm-v1": 0.5}, satisfied_share={"dpm-v1": 0.5},
-                             reward_preference={"dpm-v1": pref}, realized_time=12.0, index=index)  # fmt: skip
+                             reward_preference={"dpm-v1": pref}, realized_time=12.0, edges=edges, index=index)  # fmt: skip
 
     records = [
         record("shortest-distance", 1, 0, 0.40, 0.40),
         record("greedy-best-of-k", 1, 0, 0.60, 0.50), record("greedy-best-of-k", 2, 0, 0.70, 0.50),
-        record("generic", 1, 0, 0.58, 0.50), record("generic", 2, 0, 0.66, 0.50),
+        record("generic", 1, 0, 0.58, 0.50, edges=(0, 2)), record("generic", 2, 0, 0.66, 0.50),
         record("greedy-best-of-k[dpm-v1]", 1, 0, 0.50, 0.80), record("greedy-best-of-k[dpm-v1]", 2, 0, 0.50, 0.70),
         record("dpm-v1", 1, 0, 0.50, 0.81), record("dpm-v1", 2, 0, 0.50, 0.73),
     ]  # fmt: skip
@@ -112,13 +117,16 @@ def test_summary_pairs_each_model_with_its_greedy_request_by_request() -> None:
     assert stats["generic"]["vs_greedy"]["baseline"] == "greedy-best-of-k"
     assert stats["generic"]["vs_greedy"]["mean_difference"] == pytest.approx(-0.03)
     assert stats["generic"]["vs_greedy"]["ci95"] == pytest.approx([-0.03 - 0.127062, -0.03 + 0.127062], abs=1e-5)
+    # It drove another route than greedy's on one request of two.
+    assert stats["generic"]["vs_greedy"]["other_route_share"] == 0.5
     # dpm-v1 is paired on its own reward: +0.01 and +0.03.
     assert stats["dpm-v1"]["vs_greedy"]["baseline"] == "greedy-best-of-k[dpm-v1]"
     assert stats["dpm-v1"]["vs_greedy"]["mean_difference"] == pytest.approx(0.02)
+    assert stats["dpm-v1"]["vs_greedy"]["other_route_share"] == 0.0
     assert "vs_greedy" not in stats["shortest-distance"]
     report = {"periods": {"afternoon": stats}}
     bound = {c["goal"]: c["bound"] for c in goal_checks(report)}["generic: mean reward (generic weights) at least greedy best-of-K's"]
-    assert bound == ">= 0.650; paired difference -0.0300, 95 % CI [-0.1571, +0.0971] over 2 episodes"
+    assert bound == ">= 0.650; paired difference -0.0300, 95 % CI [-0.1571, +0.0971] over 2 episodes; another route than greedy's on 50.0% of requests"
 
 
 def test_report_markdown_lists_the_goals_and_names_the_misses() -> None:

@@ -153,7 +153,11 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
 
     report = evaluate(scenario, [bundle, loaded], tmp_path / "eval", periods=("afternoon",), seeds=1, env_config=SMALL, progress=False)
     stats = report["periods"]["afternoon"]
-    assert set(stats) >= {"shortest-distance", "fastest", "greedy-best-of-k", "generic", "dpm-v1", "greedy-best-of-k[dpm-v1]"}
+    assert set(stats) >= {"shortest-distance", "fastest", "greedy-best-of-k", "generic", "dpm-v1", "greedy-best-of-k[dpm-v1]", "most-satisfying[dpm-v1]"}
+    # The most satisfying candidate's gain is the bound quoted on the satisfaction goal.
+    ceiling = stats["most-satisfying[dpm-v1]"]["satisfaction_improvement_vs_generic"]["dpm-v1"]
+    bounds = {c["goal"]: c["bound"] for c in report["goals"]}
+    assert bounds["dpm-v1: satisfaction gain over generic"] == f">= 17% (paper; most satisfying of the K candidates, the bound: {ceiling:.0%})"
     for name, s in stats.items():
         assert s["requests"] == SMALL.requests_per_episode, name
         assert 0.0 <= s["mean_reward_generic_weights"] <= 1.0
