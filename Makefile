@@ -36,6 +36,7 @@ test: $(DEFAULT_SCENARIO)/scenario.json redis-server
 bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/foundation.py --out bench/foundation.json
 	$(BIN)/python bench/planner.py
+	$(BIN)/python bench/training.py
 	$(BIN)/python bench/service.py
 	$(BIN)/python bench/drivers.py
 	$(BIN)/python bench/drivers_sumo.py --hours 8

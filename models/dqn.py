@@ -59,15 +59,16 @@ class DQNConfig:
     """Replay capacity in transitions (about 67 episodes of 150 requests). Each slot holds two
     observations, about 2·(E·(4·F_e + K) + 4·2·N) bytes: ~30 KB for a 300-road network."""
     batch_size: int = 32
-    """Transitions per gradient step (each is K candidates, so 32·K graph copies per pass)."""
+    """Transitions per gradient step: the target scores all K candidates of each next observation
+    (32·K graph copies, without gradients), the online network only the taken one (32 copies)."""
     learning_starts: int = 500
     """Environment steps of pure collection before the first update, so the first batches are not
     drawn from a handful of transitions."""
     train_frequency: int = 4
     """One gradient step every this many environment steps (CleanRL's and SB3's default): each
-    transition is replayed batch_size / 4 = 8 times on average. An update is not cheap: a batch
-    is 32·K graph copies, about 0.4-0.9 s on one shared CPU core for a 440-road grid with the
-    default network, so one update per request would cost more than the SUMO steps."""
+    transition is replayed batch_size / 4 = 8 times on average. An update is not cheap: on the
+    default scenario it takes about 70 ms on one shared CPU core (``bench/training.py``), against
+    about 16 ms for a request's env step, so one update per request would dominate training."""
     target_network_frequency: int = 250
     """Gradient steps between target-network syncs; with ``train_frequency`` 4 that is every
     1,000 requests (about 7 episodes). CleanRL counts environment steps instead; this counts
@@ -386,10 +387,12 @@ class DQNAgent:
             # forward_batch gives -inf at padding rows, so the max runs over valid candidates only.
             target_max = self.target_network.forward_batch(nxt.graphs, nxt.masks, nxt.valid, candidate_x=nxt.candidate_x).max(dim=1).values
             td_target = batch.rewards + self.config.gamma * target_max * (1.0 - batch.dones)
-        # No valid mask here: only the taken (valid) action's value is gathered, and leaving the
-        # other entries finite keeps -inf out of the autograd graph.
-        q_all = self.q_network.forward_batch(obs.graphs, obs.masks, candidate_x=obs.candidate_x)
-        old_val = q_all.gather(1, batch.actions[:, None]).squeeze(1)
+        # Only the taken candidate's value enters the loss, and candidates share nothing in the
+        # network, so only its graph copy is scored: B copies instead of B·K through the pass that
+        # carries gradients, with the same loss and gradients.
+        rows = torch.arange(len(batch), device=obs.masks.device)
+        taken_x = None if obs.candidate_x is None else obs.candidate_x[rows, batch.actions][:, None]
+        old_val = self.q_network.forward_batch(obs.graphs, obs.masks[rows, batch.actions][:, None], candidate_x=taken_x).squeeze(1)
         loss = F.mse_loss(old_val, td_target)
 
         self.optimizer.zero_grad()

@@ -305,6 +305,41 @@ def test_update_loss_is_squared_td_error(builder: FeatureBuilder) -> None:
     assert agent.updates == 1
 
 
+def test_an_update_scores_only_the_taken_candidates_and_steps_as_the_full_pass_would(builder: FeatureBuilder) -> None:
+    rng = np.random.default_rng(8)
+    buffer = ReplayBuffer(8, seed=0)
+    for action in (0, 3, 1, 2, 3, 0):
+        obs, _ = bandit_observation(builder, rng)
+        next_obs, _ = bandit_observation(builder, rng)
+        buffer.add(obs, action, float(rng.random()), next_obs, False)
+    batch = buffer.sample(6)
+    agents = [DQNAgent(DQNConfig(gamma=0.5, seed=3), SMALL_NET) for _ in range(2)]
+    for agent in agents:
+        torch.manual_seed(5)
+        with torch.no_grad():
+            agent.q_network.head[-1].weight.normal_(0.0, 0.3)  # Q then depends on the graph, not only the reward column
+        agent.target_network.load_state_dict(agent.q_network.state_dict())
+    info = agents[0].update(batch)
+
+    # The same step written out over all K candidates, then gathered.
+    reference = agents[1]
+    with torch.no_grad():
+        nxt = batch.next_observations
+        target_max = reference.target_network.forward_batch(nxt.graphs, nxt.masks, nxt.valid, candidate_x=nxt.candidate_x).max(dim=1).values
+        td_target = batch.rewards + 0.5 * target_max
+    obs = batch.observations
+    q_all = reference.q_network.forward_batch(obs.graphs, obs.masks, candidate_x=obs.candidate_x)
+    loss = torch.nn.functional.mse_loss(q_all.gather(1, batch.actions[:, None]).squeeze(1), td_target)
+    reference.optimizer.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(reference.q_network.parameters(), reference.config.max_grad_norm)
+    reference.optimizer.step()
+
+    assert info["loss"] == pytest.approx(loss.item(), rel=1e-5)
+    for (name, mine), theirs in zip(agents[0].q_network.named_parameters(), reference.q_network.parameters()):
+        assert torch.allclose(mine, theirs, atol=1e-6), name
+
+
 def test_target_network_syncs_every_n_updates(builder: FeatureBuilder) -> None:
     rng = np.random.default_rng(7)
     obs, answer = bandit_observation(builder, rng)
