@@ -30,6 +30,7 @@ from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, VOCABULARY
 from models.profiling import OccupancyLog, profile_driver
 from models.trajectory import TrajectoryRecords, read_trajectories, write_trajectories
+from reporting import write_json_report
 
 SAMPLE_HZ = 10.0
 SPEED_MPS = 10.0
@@ -171,9 +172,7 @@ def main() -> None:
         }
         print(json.dumps(result["positions"], indent=2))
     result["command"] = "bench/drivers.py " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "out")
-    tmp_out = args.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(result, indent=2) + "\n")
-    tmp_out.replace(args.out)
+    write_json_report(args.out, result)
     print(f"wrote {args.out}")
 
 

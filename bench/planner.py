@@ -35,7 +35,6 @@ p50 <= 30 ms on the full map) are for HTTP latency; in-process numbers must be w
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -66,6 +65,7 @@ from simulator_bridge import demand  # noqa: E402
 
 sys.path.append(str(BENCH))
 from paths import congested_snapshot, largest_turn_component, routable_pairs  # noqa: E402
+from reporting import write_json_report  # noqa: E402
 
 # The architecture simulator_bridge/training.py trains by default.
 TRAINING_ARCHITECTURE = QNetConfig(node_features=len(NODE_FEATURES), edge_features=len(EDGE_FEATURES), hidden_size=32, head_hidden=32)
@@ -238,10 +238,7 @@ def main() -> None:
             flush=True,
         )
     report["machine"]["load_average_after"] = list(os.getloadavg())
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(args.out)
+    write_json_report(args.out, report)
     print(f"wrote {args.out}")
 
 

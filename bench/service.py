@@ -82,6 +82,7 @@ from simulator_bridge.state_bus import RedisStateBus  # noqa: E402
 
 sys.path.append(str(BENCH))
 from paths import congested_snapshot, routable_pairs  # noqa: E402
+from reporting import write_json_report  # noqa: E402
 from planner import LUST_OSM, TRAINING_ARCHITECTURE, convert_full_lust, percentiles  # noqa: E402
 
 SCENARIOS = (("default", "scenarios/default"), ("lust-crop", "scenarios/bench-lust-crop"), ("lust-full", "scenarios/bench-lust-full"))
@@ -470,10 +471,7 @@ def main() -> None:
             redis.close()
     report["machine"]["load_average_end"] = load_average()
     report["wall_s"] = round(time.monotonic() - began, 1)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = args.out.with_suffix(".json.tmp")
-    tmp_out.write_text(json.dumps(report, indent=2) + "\n")
-    tmp_out.replace(args.out)
+    write_json_report(args.out, report)
     print(f"wrote {args.out} in {report['wall_s']} s")
 
 

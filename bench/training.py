@@ -25,7 +25,6 @@ torch runs on one thread, as in training.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -46,6 +45,9 @@ from models.rewards import RewardWeights  # noqa: E402
 from simulator_bridge.route_env import EnvConfig, RouteEnv  # noqa: E402
 from simulator_bridge.scenario import Scenario  # noqa: E402
 from simulator_bridge.training import TrainConfig  # noqa: E402
+
+sys.path.append(str(BENCH))
+from reporting import write_json_report  # noqa: E402
 
 SCENARIOS = (("default", "scenarios/default"), ("lust-crop", "scenarios/bench-lust-crop"))
 
@@ -156,10 +158,7 @@ def main() -> None:
             flush=True,
         )
     report["machine"]["load_average_after"] = list(os.getloadavg())
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=2) + "\n")
-    tmp.replace(args.out)
+    write_json_report(args.out, report)
     print(f"wrote {args.out}")
 
 
