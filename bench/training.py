@@ -16,7 +16,8 @@ from which it times, on the same batches and alternating which goes first:
 * ``update_all_k_ms``: the same step with the online pass over all K candidates and the taken
   one gathered afterwards, as the update did before; the loss and gradients are the same.
 
-The episode estimate adds 150 env steps and 150 / ``train_frequency`` updates; evaluation
+The episode estimate adds a reset (``reset_ms``: a later one, which reloads the saved state; the
+first also runs the warm-up), 150 env steps and 150 / ``train_frequency`` updates; evaluation
 episodes (5 every 30) are not counted. The network has the training architecture, with the
 head's last layer made random, since a fresh one is zero and its gradients would be atypical.
 torch runs on one thread, as in training.
@@ -84,8 +85,9 @@ def bench_scenario(scenario: Scenario, updates: int) -> dict[str, object]:
     rng = np.random.default_rng(0)
     env = RouteEnv(scenario, "morning", weights=RewardWeights.GENERIC, config=env_config, seed=0)
     try:
+        env.reset(seed=1)  # the first reset also runs the period's warm-up and saves the state
         started = time.perf_counter()
-        obs, _ = env.reset(seed=1)
+        obs, _ = env.reset(seed=2)
         reset_s = time.perf_counter() - started
         step_s: list[float] = []
         done = False
