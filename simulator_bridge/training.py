@@ -189,6 +189,12 @@ def train(
             recent = [r["reward"] for r in curve_rows[-30:]]
             bar.update(1)
             bar.set_postfix(mean_reward=f"{np.mean(recent):.3f}", eps=f"{row['epsilon']:.2f}", best_eval=f"{best_eval:.3f}")
+            if not math.isnan(row["eval_reward"]):
+                # One line per evaluation, also without the bar, so that a long run's log shows its progress.
+                tqdm.write(
+                    f"{config.bundle_id} episode {episode}: evaluation {row['eval_reward']:.3f} (best {best_eval:.3f}), "
+                    f"mean reward of the last {len(recent)} {np.mean(recent):.3f}, {episode / (row['wall_s'] / 60.0):.1f} episodes/min"
+                )
             if (
                 config.time_budget_s is not None
                 and row["wall_s"] > config.time_budget_s

@@ -117,7 +117,7 @@ def test_a_seed_repeats_the_background_traffic_whatever_ran_before(scenario: Sce
     assert other[0] != first[0]  # a different seed meets different traffic
 
 
-def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path: Path) -> None:
+def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from models.dqn import DQNConfig
     from simulator_bridge.training import TrainConfig, train
 
@@ -134,6 +134,9 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     assert [int(r["episode"]) for r in rows] == [1, 2, 3]
     assert rows[1]["eval_reward"] != "" and rows[0]["eval_reward"] == ""
     assert (tmp_path / "generic.curves.png").stat().st_size > 1000
+    # Without the progress bar, each evaluation still logs a line.
+    logged = [line for line in capsys.readouterr().out.splitlines() if line.startswith("generic episode")]
+    assert len(logged) == 1 and logged[0].startswith(f"generic episode 2: evaluation {float(rows[1]['eval_reward']):.3f}")
 
     # Fine-tuning a preference model starts from the generic weights.
     pref_config = TrainConfig(
