@@ -81,7 +81,8 @@ def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | 
 
 def most_satisfying_policy(preference: PreferenceVector, name: str) -> Policy:
     """The candidate with the highest r_p under ``preference``, whatever its time: the most
-    satisfaction any policy that chooses among the same K candidates can reach."""
+    satisfaction a policy choosing among the same K candidates can reach on these requests (up to
+    the small changes in traffic that each policy's own routed vehicles make)."""
     return greedy_reward_policy(RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), preference, name=f"most-satisfying[{name}]")
 
 
