@@ -250,6 +250,7 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
         diff = [abs(r.actual_time - r.ideal_time) for r in rs]
         delay = [abs(r.actual_time - r.route_ideal_time) for r in rs]
         realized = [r.realized_time for r in rs if r.realized_time is not None]
+        planned = [r.actual_time for r in rs if r.realized_time is not None]
         out[name] = {
             "requests": len(rs),
             "mean_reward_generic_weights": float(np.mean([r.reward_generic for r in rs])),
@@ -266,6 +267,8 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             "realized_time_mean_s": float(np.mean(realized)) if realized else float("nan"),
             "realized_time_median_s": _pct(realized, 50),
             "arrived_share": len(realized) / len(rs),
+            # How far the ETA planned on (Ta) is from what the vehicles then drove, over the arrived ones.
+            "realized_over_eta": float(np.sum(realized) / np.sum(planned)) if realized else float("nan"),
             "satisfaction": {p: float(np.mean([r.satisfaction[p] for r in rs])) for p in preferences},
             "satisfied_edge_share": {p: float(np.mean([r.satisfied_share[p] for r in rs])) for p in preferences},
             "mean_reward_preference_weights": {p: float(np.mean([r.reward_preference[p] for r in rs])) for p in preferences},
@@ -439,21 +442,22 @@ def render_markdown(report: dict[str, object]) -> str:
     lines += [
         "Ti is the request's ideal time (the least free-flow time between its junctions, the reward's Ti); Ti(route) is the",
         "chosen route's own free-flow time, so |Ta − Ti(route)| is the delay it meets. Ta is the estimate planned on;",
-        "realized is SUMO's arrival minus departure of the routed vehicle.",
+        "realized is SUMO's arrival minus departure of the routed vehicle; realized / Ta sums both over the vehicles",
+        "that arrived: how far the ETA planned on is from what they drove.",
         "",
     ]
     for period, stats in report["periods"].items():  # type: ignore[union-attr]
         prefs = sorted(next(iter(stats.values()))["satisfaction"])
         lines += [f"## {period}", ""]
         head = ("| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest | "
-                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | arrived | decision ms |")
-        lines += [head, "|" + "---|" * 10]
+                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | realized / Ta | arrived | decision ms |")
+        lines += [head, "|" + "---|" * 11]
         for name, s in stats.items():
             lines.append(
                 f"| {name} | {s['mean_reward_generic_weights']:.3f} | {s['time_diff_median_s']:.1f} | {s['time_diff_p80_s']:.1f} | "
                 f"{s.get('time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['route_time_diff_median_s']:.1f} | "
                 f"{s.get('route_time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | "
-                f"{s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
+                f"{s.get('realized_over_eta', float('nan')):.2f} | {s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
             )
         if prefs:
             lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic [{p}] | reward [{p}]" for p in prefs) + " |"]

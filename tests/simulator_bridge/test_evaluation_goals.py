@@ -129,6 +129,16 @@ def test_summary_pairs_each_model_with_its_greedy_request_by_request() -> None:
     assert bound == ">= 0.650; paired difference -0.0300, 95 % CI [-0.1571, +0.0971] over 2 episodes; another route than greedy's on 50.0% of requests"
 
 
+def test_realized_over_eta_sums_the_arrived_vehicles_only() -> None:
+    def record(actual: float, realized: float | None) -> RequestRecord:
+        return RequestRecord("fastest", "evening", 1, "v", 0, 1, 10.0, actual, 100.0, 10.0, 0.5, 1.0, realized_time=realized)
+
+    # (15 + 45) / (10 + 20) = 2.0; the vehicle that never arrived (Ta 100 s) is left out of both sums.
+    stats = summarise([record(10.0, 15.0), record(20.0, 45.0), record(100.0, None)], {})
+    assert stats["fastest"]["realized_over_eta"] == pytest.approx(2.0)
+    assert stats["fastest"]["arrived_share"] == pytest.approx(2 / 3)
+
+
 def test_report_markdown_lists_the_goals_and_names_the_misses() -> None:
     text = render_markdown(report())
     assert "## Goals" in text and "mean \\|Ta-Ti\\|" in text
