@@ -69,10 +69,11 @@ import torch
 from models.network import ROAD_CURVED, JUNCTION_COMPLEX, RoadNetwork
 from models.preferences import TRAFFIC_HIGH_OCCUPANCY
 from models.snapshot import Snapshot
-from models.travel_time import TRAVEL_TIME_TIME_CONSTANT_S
+from models.travel_time import FREE_FLOW_PRIOR_VEHICLES, TRAVEL_TIME_TIME_CONSTANT_S
 
-FEATURE_SPEC_VERSION = 4
-"""4: adds the candidate's immediate reward (``immediate_reward``). 3: adds the per-candidate
+FEATURE_SPEC_VERSION = 5
+"""5: travel_time is averaged over the vehicles on each edge (an empty edge no longer counts as
+free flow), and Ta and Ti include the junctions' free-flow crossing. 4: adds the candidate's immediate reward (``immediate_reward``). 3: adds the per-candidate
 features (``CANDIDATE_FEATURES``). 2: travel_time is the cycle-averaged value of
 ``models.travel_time`` (1 was SUMO's last step)."""
 
@@ -91,7 +92,7 @@ EDGE_FEATURES: tuple[tuple[str, str], ...] = (
     ("occupancy", "occupancy fraction, clipped 0..1"),
     ("vehicle_density", "vehicle_count / capacity (length*lanes/7.5 m, at least 1), clipped 0..1"),
     ("speed_ratio", "mean_speed / speed_limit, clipped 0..1.5"),
-    ("travel_time_ratio", "log(clip(travel_time / free_flow_time, 0.5, 50)) / log(50); travel_time averaged over signal cycles"),
+    ("travel_time_ratio", "log(clip(travel_time / free_flow_time, 0.5, 50)) / log(50); travel_time averaged over signal cycles, weighted by the vehicles on the edge"),
     ("lanes", "min(lanes, 3) / 3"),
     ("length_ratio", "log(clip(length / network median edge length, 1/20, 20)) / log(20)"),
     ("road_curved", "1 if road_type is curved else 0"),
@@ -139,6 +140,8 @@ def feature_spec() -> dict[str, Any]:
         "request_node_features": [NODE_FEATURE_NAMES[i] for i in REQUEST_NODE_COLUMNS],
         "traffic_high_occupancy": TRAFFIC_HIGH_OCCUPANCY,
         "travel_time_time_constant_s": TRAVEL_TIME_TIME_CONSTANT_S,
+        "travel_time_prior_vehicles": FREE_FLOW_PRIOR_VEHICLES,
+        "junction_crossing": "Ta and Ti pay each junction's free-flow crossing (RoadNetwork.junction_crossing_s)",
     }
 
 

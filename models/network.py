@@ -37,6 +37,16 @@ network keeps them as CSR arrays: the allowed next edges of edge ``a`` are
   :func:`connections_csr`) or use :meth:`RoadNetwork.with_connections` to say otherwise.
 
 Connections are topology, so they are part of the fingerprint.
+
+**Junction crossing time** (``junction_crossing_s``, per edge). SUMO's edge lengths stop at the
+junction; a vehicle then drives the junction's internal lanes, at the lower speed SUMO sets on them
+for the turn's radius. Following the routed vehicles on the LuST crop put 13.5 s of a 128 s trip
+inside junctions, and the route planner's times left it out. So each edge carries the free-flow
+seconds of crossing the junction at its end: for every passenger connection leaving the edge, the
+length / speed of its chain of internal lanes (``via``), averaged over the connections. A route
+pays it at every edge but its last (arriving crosses no junction), in its ideal time as in its
+actual time. Networks built by hand have none (zeros) unless they pass it. It is a static
+attribute, so it is part of the fingerprint.
 """
 
 from __future__ import annotations
@@ -151,6 +161,36 @@ def _passenger_connection(connection) -> bool:
     )
 
 
+_MAX_INTERNAL_LANES = 4
+"""Internal lanes followed per connection: SUMO splits a turn that waits inside the junction in two."""
+
+
+def _internal_lane_seconds(net, connection) -> float:
+    """Free-flow seconds along a sumolib connection's chain of internal lanes (0 without one)."""
+    seconds = 0.0
+    via = connection.getViaLaneID()
+    for _ in range(_MAX_INTERNAL_LANES):
+        if not via:
+            break
+        lane = net.getLane(via)
+        seconds += lane.getLength() / max(lane.getSpeed(), 0.1)
+        via = next((c.getViaLaneID() for c in lane.getOutgoing() if c.getViaLaneID()), "")
+    return seconds
+
+
+def _checked_crossing(values: np.ndarray | None, num_edges: int) -> np.ndarray:
+    if values is None:
+        crossing = np.zeros(num_edges, dtype=np.float64)
+    else:
+        crossing = np.array(values, dtype=np.float64)
+        if crossing.shape != (num_edges,):
+            raise NetworkError(f"junction_crossing_s must hold one value per edge ({num_edges}), got shape {crossing.shape}")
+        if not (np.isfinite(crossing).all() and (crossing >= 0).all()):
+            raise NetworkError("junction_crossing_s must be finite, non-negative seconds")
+    crossing.setflags(write=False)
+    return crossing
+
+
 @dataclass(frozen=True, eq=False)
 class RoadNetwork:
     """Arrays over junctions (N) and directed edges (E); index i of every edge array is edge i.
@@ -177,6 +217,8 @@ class RoadNetwork:
     # Allowed edge-to-edge transitions (module docstring). None for both: default_connections.
     conn_indptr: np.ndarray | None = None  # (E + 1,) int32
     conn_to: np.ndarray | None = None  # (C,) int32, sorted and unique within each edge's slice
+    # Free-flow seconds through the junction at each edge's end (module docstring). None: zeros.
+    junction_crossing_s: np.ndarray | None = None  # (E,) float64
 
     def __post_init__(self) -> None:
         if (self.conn_indptr is None) != (self.conn_to is None):
@@ -189,9 +231,11 @@ class RoadNetwork:
             )
         indptr.setflags(write=False)
         to.setflags(write=False)
+        crossing = _checked_crossing(self.junction_crossing_s, len(self.edge_ids))
         # Frozen dataclass: normalised arrays are stored once, here, before anything can read them.
         object.__setattr__(self, "conn_indptr", indptr)
         object.__setattr__(self, "conn_to", to)
+        object.__setattr__(self, "junction_crossing_s", crossing)
 
     # ---- loading -------------------------------------------------------------------------
 
@@ -204,7 +248,8 @@ class RoadNetwork:
         if not path.is_file():
             raise NetworkError(f"net file {path} does not exist")
         try:
-            net = sumolib.net.readNet(str(path), withInternal=False, withPrograms=False)
+            # Internal lanes are read only for the junction crossing times.
+            net = sumolib.net.readNet(str(path), withInternal=True, withPrograms=False)
         except Exception as exc:  # sumolib raises bare SAX/IO errors
             raise NetworkError(f"cannot read net file {path}: {exc}") from exc
 
@@ -247,12 +292,17 @@ class RoadNetwork:
         edge_position = {e.getID(): i for i, e in enumerate(edges)}
         turn_from: list[int] = []
         turn_to: list[int] = []
+        crossing = np.zeros(n, dtype=np.float64)
         for i, e in enumerate(edges):
+            crossings: list[float] = []
             for to_edge, conns in e.getOutgoing().items():
                 j = edge_position.get(to_edge.getID())
-                if j is not None and any(_passenger_connection(c) for c in conns):
+                usable = [c for c in conns if _passenger_connection(c)]
+                if j is not None and usable:
                     turn_from.append(i)
                     turn_to.append(j)
+                    crossings += [_internal_lane_seconds(net, c) for c in usable]
+            crossing[i] = float(np.mean(crossings)) if crossings else 0.0
         conn_indptr, conn_to = connections_csr(n, np.array(turn_from, np.int64), np.array(turn_to, np.int64))
 
         to_ids = [e.getToNode().getID() for e in edges]
@@ -285,6 +335,7 @@ class RoadNetwork:
             source=str(path),
             conn_indptr=conn_indptr,
             conn_to=conn_to,
+            junction_crossing_s=crossing,
         )
 
     def with_connections(self, transitions: "np.ndarray | list[tuple[int, int]]") -> "RoadNetwork":
@@ -367,7 +418,8 @@ class RoadNetwork:
                 (
                     f"E|{eid}|{self.junction_ids[self.edge_from[i]]}|{self.junction_ids[self.edge_to[i]]}"
                     f"|{int(self.lanes[i])}|{self.length[i]:.1f}|{self.speed_limit[i]:.2f}"
-                    f"|{int(self.road_type[i])}|{int(self.complexity[i])}|{int(self.signalised[i])}\n"
+                    f"|{int(self.road_type[i])}|{int(self.complexity[i])}|{int(self.signalised[i])}"
+                    f"|{self.junction_crossing_s[i]:.1f}\n"
                 ).encode()
             )
         for a, b in zip(self.conn_from.tolist(), self.conn_to.tolist()):

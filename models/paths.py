@@ -5,12 +5,15 @@ return K paths quickly, the fastest among them, and the others must be genuine a
 rather than the fastest path with one block swapped.
 
 **Cost model** (:func:`edge_costs`). Driving edge *e* now costs the snapshot's travel time
-(length / current mean speed, measured by the bridge) plus the expected signal wait at its end:
+(length / mean speed, averaged by ``models.travel_time``) plus crossing the junction at its end:
+the expected signal wait and the time on the junction's internal lanes (:func:`junction_costs`):
 
-    cost(e) = travel(e) + wait(e)
+    cost(e) = travel(e) + junction(e)
     travel(e) = min(travel_time(e), length(e) / QUEUE_DISCHARGE_SPEED_MPS)
+    junction(e) = wait(e) + crossing(e)
     wait(e) = time_to_green(e)  if e is signalised and its light is not green (red or yellow)
             = 0                 otherwise
+    crossing(e) = RoadNetwork.junction_crossing_s[e]   (free-flow seconds on the internal lanes)
 
 The cap on travel(e) matters on queued edges: SUMO reports length / mean speed, which grows
 without bound while the vehicles on an edge stand still at a red light (we saw 10^5 s), although
@@ -19,13 +22,14 @@ stop-and-go crawl; a discharging queue's front moves at about 4 m/s) bounds it; 
 itself is charged separately by wait(e).
 
 This is the paper's Fig. 3 behaviour: a light that will stay red for another 120 s makes a
-detour faster. The wait is charged when the vehicle crosses the junction at the edge's end, so a
-path does not pay it on its last edge: arriving at the destination crosses no junction. The
+detour faster. The junction is charged when the vehicle crosses it at the edge's end, so a path
+does not pay it on its last edge: arriving at the destination crosses no junction. The
 search honours that exactly (see the weights q below), so the fastest candidate's
 ``actual_time`` is the true minimum of this model over the routes SUMO allows.
 
-**Ideal time** Ti sums length / speed limit over the path, and **actual time** Ta sums the cost
-above, as the paper's reward needs (Ti has no junction or signal time). A *request's* ideal time
+**Ideal time** Ti sums length / speed limit over the path, plus the free-flow crossing of each
+junction it passes, and **actual time** Ta sums the cost above, as the paper's reward needs (Ti has
+no signal wait and no traffic). A *request's* ideal time
 (``CandidateGenerator.ideal_time``) is the least such Ti over every allowed route between its two
 junctions: the reward compares each candidate's Ta with it, so that all candidates of a request
 are measured against the same best case.
@@ -132,10 +136,22 @@ def edge_travel_times(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     return np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
 
 
+def junction_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
+    """Seconds to cross the junction at each edge's end now: the signal wait plus the free-flow
+    time on its internal lanes (module docstring's junction(e)). A route's last edge does not pay it."""
+    return signal_wait(network, snapshot) + network.junction_crossing_s
+
+
 def edge_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     """Seconds to drive each edge now and cross the junction at its end (module docstring's model)."""
     check_snapshot(network, snapshot)
-    return edge_travel_times(network, snapshot) + signal_wait(network, snapshot)
+    return edge_travel_times(network, snapshot) + junction_costs(network, snapshot)
+
+
+def free_flow_route_time(network: RoadNetwork, edges: np.ndarray) -> float:
+    """A route's ideal time Ti: free-flow seconds on its edges and through the junctions between them."""
+    edges = np.asarray(edges)
+    return float(network.free_flow_time[edges].sum() + network.junction_crossing_s[edges[:-1]].sum())
 
 
 def shared_length_fraction(edges_a: np.ndarray, edges_b: np.ndarray, edge_length: np.ndarray) -> float:
@@ -161,8 +177,8 @@ class CandidatePath:
     edges: np.ndarray  # int32 edge indices, in driving order
     junctions: np.ndarray  # int32 junction indices, len(edges) + 1
     length_m: float
-    ideal_time: float  # Ti: sum of length / speed limit (no junction or signal time)
-    actual_time: float  # Ta: sum of the snapshot's travel_time plus expected signal wait
+    ideal_time: float  # Ti: sum of length / speed limit and the junctions' free-flow crossing
+    actual_time: float  # Ta: sum of travel times, signal waits and junction crossings
     signal_wait: float  # the signal-wait part of actual_time
 
     @property
@@ -270,7 +286,9 @@ class CandidateGenerator:
         self._length = network.length.astype(np.float64)
         self._length_forward = self._forward(self._length[self._turn_from])
         self._free_flow = network.free_flow_time.astype(np.float64)
-        self._free_flow_backward = self._backward(np.maximum(self._free_flow[self._bwd_head], 1e-9))
+        # Arc a→b (searched backwards from the destination) costs b's free flow and crossing a's end junction.
+        crossing_tail = network.junction_crossing_s[self._bwd_indices]
+        self._free_flow_backward = self._backward(np.maximum(self._free_flow[self._bwd_head] + crossing_tail, 1e-9))
         # Free-flow times never change, so one backward search per destination serves every source.
         self._ideal_times_to = functools.lru_cache(maxsize=IDEAL_TIME_CACHE_SIZE)(self._search_ideal_times_to)
 
@@ -289,7 +307,6 @@ class CandidateGenerator:
         check_snapshot(self.network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
         cost = edge_costs(self.network, snapshot)
-        wait = cost - travel
         query = self._query(source, destination, cost, travel)
 
         dist_s, pred_s = self._search_forward(query.forward, query.departing)
@@ -313,13 +330,14 @@ class CandidateGenerator:
             self._offer_via_paths(chosen, query.weight, p0, dist_s, pred_s, pred_s_list, dist_t, pred_t, cost_limit)
         if not chosen.full and self.settings.max_penalty_rounds > 0:
             self._offer_penalty_paths(chosen, query, cost_limit)
+        wait = signal_wait(self.network, snapshot)
         paths = [self._evaluate(edges, junctions, travel, wait) for edges, junctions in chosen.paths]
         paths.sort(key=lambda p: p.actual_time)
         return paths
 
     def ideal_time(self, source: int, destination: int) -> float:
         """The request's Ti: least free-flow seconds from ``source`` to ``destination`` over the
-        routes SUMO allows (length / speed limit, no junction or signal time).
+        routes SUMO allows (length / speed limit and the junctions' free-flow crossing; no signal wait).
 
         Raises RouteQueryError for bad indices, UnreachableError when no path exists.
         """
@@ -352,8 +370,9 @@ class CandidateGenerator:
         """The shortest path by length that makes only allowed turns (the evaluation baseline),
         with its times in this snapshot."""
         source, destination = self._check_pair(source, destination)
+        check_snapshot(self.network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
-        wait = edge_costs(self.network, snapshot) - travel
+        wait = signal_wait(self.network, snapshot)
         departing, arriving = self._departing(source), self._arriving(destination)
         dist, pred = self._search_forward(self._length_forward, departing)
         arrival = dist[arriving] + self._length[arriving]
@@ -394,8 +413,9 @@ class CandidateGenerator:
                 f"{network.edge_ids[array[i]]!r} (position {i}) to edge {network.edge_ids[array[i + 1]]!r}; "
                 f"from there a vehicle may only continue on {allowed if allowed else 'no edge (a dead end)'}"
             )
+        check_snapshot(network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
-        wait = edge_costs(network, snapshot) - travel
+        wait = signal_wait(network, snapshot)
         junctions = np.append(network.edge_from[array], network.edge_to[array[-1]])
         return self._evaluate(array, junctions, travel, wait)
 
@@ -434,7 +454,7 @@ class CandidateGenerator:
     def _query(self, source: int, destination: int, cost: np.ndarray, travel: np.ndarray) -> _Query:
         weight = cost.copy()
         arriving = self._arriving(destination)
-        # Arriving at the destination crosses no junction, so its in-edges pay no signal wait.
+        # Arriving at the destination crosses no junction, so its in-edges pay no wait or crossing.
         weight[arriving] = travel[arriving]
         return _Query(
             weight=weight,
@@ -554,7 +574,8 @@ class CandidateGenerator:
         self, edges: np.ndarray, junctions: np.ndarray, travel: np.ndarray, wait: np.ndarray
     ) -> CandidatePath:
         net = self.network
-        wait_s = float(wait[edges[:-1]].sum())  # the last edge's signal is not crossed
+        wait_s = float(wait[edges[:-1]].sum())  # the last edge's junction is not crossed
+        crossing_s = float(net.junction_crossing_s[edges[:-1]].sum())
         edges = edges.astype(np.int32, copy=True)
         junctions = junctions.astype(np.int32, copy=True)
         edges.setflags(write=False)
@@ -563,8 +584,8 @@ class CandidateGenerator:
             edges=edges,
             junctions=junctions,
             length_m=float(net.length[edges].sum()),
-            ideal_time=float(net.free_flow_time[edges].sum()),
-            actual_time=float(travel[edges].sum()) + wait_s,
+            ideal_time=float(net.free_flow_time[edges].sum()) + crossing_s,
+            actual_time=float(travel[edges].sum()) + wait_s + crossing_s,
             signal_wait=wait_s,
         )
 

@@ -9,19 +9,31 @@ to look free *now* is a winner's curse: on the shipped evaluation the routes cho
 instantaneous times took 1.33 times their estimate, and the shortest routes 0.80-0.88 times
 (docs/results/default/evaluation, before this module).
 
-``TravelTimeSmoother`` keeps, per edge, an exponential moving average of the mean speed over
-simulated time (SUMO's rerouting device averages speeds the same way; its default window is
-180 one-second steps) and replaces ``travel_time`` with length / averaged speed:
+``TravelTimeSmoother`` keeps, per edge, an exponential moving average over simulated time of the
+speed that the vehicles on the edge drove (SUMO's rerouting device averages speeds the same way; its
+default window is 180 one-second steps) and replaces ``travel_time`` with length / averaged speed.
 
-    α = 1 − exp(−Δt / τ)          Δt: simulated seconds since the previous snapshot
-    v̄ ← v̄ + α · (v − v̄)          per edge; an empty edge reports its speed limit
-    travel_time = length / max(v̄, QUEUE_DISCHARGE_SPEED_MPS)
+**Weighted by the vehicles on the edge.** SUMO reports an empty edge's mean speed as its speed
+limit. Averaging that as if it were a measurement pulls every road that is empty now and then back
+to free flow, most of all the short roads of roundabouts and junction approaches, which a vehicle
+crosses in a few seconds: on the LuST crop, the fastest routes' roads took 110 s against the 72 s
+planned on them (a libsumo script following the routed vehicles, the README's evaluation). So the
+average is of vehicle-seconds, with a small prior of ``FREE_FLOW_PRIOR_VEHICLES`` vehicles at the
+speed limit that only an empty edge notices:
+
+    α = 1 − exp(−Δt / τ)                       Δt: simulated seconds since the previous snapshot
+    S ← S + α · (n + ε − S)                     n: vehicles on the edge now, ε: the prior
+    D ← D + α · (n · v + ε · v_limit − D)       v: their mean speed
+    v̄ = D / S,  travel_time = length / max(v̄, QUEUE_DISCHARGE_SPEED_MPS)
+
+An edge that vehicles use keeps what they measured; one left empty relaxes to its speed limit
+over a few τ, as the vehicles' weight fades below the prior's.
 
 Weighting by Δt makes the average independent of how often snapshots arrive (every simulated
 second for the service's bus follower, every request interval for the training environment) and
 robust to skipped ones. Everything else in the snapshot (occupancy, counts, signal state and time
-to green) stays instantaneous: those are facts about now, and the signal wait of the first
-light is charged from the live ``time_to_green`` (``models.paths.edge_costs``).
+to green) stays instantaneous: those are facts about now, and the signal waits are charged from
+the live ``time_to_green`` (``models.paths.edge_costs``).
 
 The first snapshot, and the first after simulated time went backwards (a reloaded simulation),
 starts the average at its own speeds.
@@ -42,28 +54,43 @@ TRAVEL_TIME_TIME_CONSTANT_S = 90.0
 """τ of the speed average: about one signal cycle of the shipped scenarios (60-120 s), so a red
 phase and a green phase weigh alike, while a jam that builds up shows within a couple of minutes."""
 
+FREE_FLOW_PRIOR_VEHICLES = 0.1
+"""ε: the weight, in vehicles, of the speed limit in each edge's average. A tenth of a vehicle: one
+vehicle's measurement outweighs it for 2τ after the vehicle has left."""
+
 
 class TravelTimeSmoother:
-    """Per-edge moving average of mean speed over simulated time (see the module docstring)."""
+    """Per-edge, vehicle-weighted moving average of speed over simulated time (module docstring)."""
 
-    def __init__(self, network: RoadNetwork, *, time_constant_s: float = TRAVEL_TIME_TIME_CONSTANT_S) -> None:
+    def __init__(
+        self,
+        network: RoadNetwork,
+        *,
+        time_constant_s: float = TRAVEL_TIME_TIME_CONSTANT_S,
+        prior_vehicles: float = FREE_FLOW_PRIOR_VEHICLES,
+    ) -> None:
         if not (math.isfinite(time_constant_s) and time_constant_s > 0):
             raise ValueError(f"time_constant_s must be a positive number of seconds, got {time_constant_s!r}")
+        if not (math.isfinite(prior_vehicles) and prior_vehicles > 0):
+            raise ValueError(f"prior_vehicles must be a positive number of vehicles, got {prior_vehicles!r}")
         self.network = network
         self.time_constant_s = float(time_constant_s)
+        self.prior_vehicles = float(prior_vehicles)
         self._length = network.length.astype(np.float64)
-        self._speed: np.ndarray | None = None
+        self._prior_distance = self.prior_vehicles * network.speed_limit.astype(np.float64)
+        self._vehicles: np.ndarray | None = None  # S
+        self._distance: np.ndarray | None = None  # D, vehicle-metres per second
         self._sim_time = -math.inf
 
     def reset(self) -> None:
         """Forget the history: the next snapshot starts the average afresh."""
-        self._speed = None
+        self._vehicles = self._distance = None
         self._sim_time = -math.inf
 
     @property
     def averaged_speed(self) -> np.ndarray | None:
-        """The current per-edge average speed (m/s), or None before the first snapshot."""
-        return None if self._speed is None else self._speed.copy()
+        """The current per-edge average speed v̄ = D / S (m/s), or None before the first snapshot."""
+        return None if self._vehicles is None or self._distance is None else self._distance / self._vehicles
 
     def update(self, snapshot: Snapshot) -> Snapshot:
         """Fold ``snapshot`` into the average; return it with ``travel_time`` from the average."""
@@ -72,13 +99,17 @@ class TravelTimeSmoother:
                 f"snapshot has {snapshot.num_edges} edges but the smoother's network has {len(self._length)}; "
                 "smooth each network's snapshots with its own TravelTimeSmoother"
             )
+        count = np.maximum(snapshot.vehicle_count.astype(np.float64), 0.0)
         speed = np.maximum(snapshot.mean_speed.astype(np.float64), 0.0)
+        vehicles = count + self.prior_vehicles
+        distance = count * speed + self._prior_distance
         dt = float(snapshot.sim_time) - self._sim_time
-        if self._speed is None or dt < 0:
-            self._speed = speed
+        if self._vehicles is None or self._distance is None or dt < 0:
+            self._vehicles, self._distance = vehicles, distance
         elif dt > 0:
             alpha = 1.0 - math.exp(-dt / self.time_constant_s)
-            self._speed = self._speed + alpha * (speed - self._speed)
+            self._vehicles = self._vehicles + alpha * (vehicles - self._vehicles)
+            self._distance = self._distance + alpha * (distance - self._distance)
         self._sim_time = float(snapshot.sim_time)
-        travel = self._length / np.maximum(self._speed, QUEUE_DISCHARGE_SPEED_MPS)
+        travel = self._length / np.maximum(self._distance / self._vehicles, QUEUE_DISCHARGE_SPEED_MPS)
         return replace(snapshot, travel_time=travel)

@@ -66,7 +66,7 @@ from models.features import (
     candidate_masks,
 )
 from models.network import RoadNetwork
-from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, shared_length_fraction, signal_wait
+from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, junction_costs, shared_length_fraction
 from models.preferences import PreferenceError, PreferenceVector, most_similar, preference_similarity
 from models.qnet import BasePass, QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
@@ -251,16 +251,16 @@ class RoutePlan:
     """The route's polyline: (lon, lat) degrees, or (x, y) metres when ``geometry_crs`` is "xy"."""
     length_m: float
     ideal_time: float
-    """The route's free-flow seconds: at the speed limits, no junction time."""
+    """The route's free-flow seconds: at the speed limits, with the junctions' free-flow crossing."""
     best_ideal_time: float
     """Ti of the request: the least free-flow seconds from the start to the destination over any
     allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares ``eta`` with
     it, as in training."""
     eta: float
-    """Ta: seconds in the snapshot's traffic, with the expected signal waits."""
+    """Ta: seconds in the snapshot's traffic, with the expected signal waits and junction crossings."""
     edge_times: list[float]
     """Seconds each route edge costs in the snapshot planned on (its share of ``eta``; the last
-    edge pays no signal wait). ``service.replan.eta_degraded`` compares the remaining edges' share
+    edge crosses no junction). ``service.replan.eta_degraded`` compares the remaining edges' share
     with the live costs."""
     reward: dict[str, float | None]
     """satisfaction (None without a driver preference), time, flow, total."""
@@ -490,8 +490,8 @@ class Planner:
         cost = edge_costs(net, snapshot)
         weight = cost.copy()
         arriving = np.flatnonzero(net.edge_to == destination)
-        # As in models/paths.py: the edges into the destination cross no junction, so no signal wait.
-        weight[arriving] -= signal_wait(net, snapshot)[arriving]
+        # As in models/paths.py: the edges into the destination cross no junction.
+        weight[arriving] -= junction_costs(net, snapshot)[arriving]
         # scipy drops explicit zeros from a sparse graph; a zero-cost edge must stay an arc.
         arc = np.maximum(weight[self._turn_from], 1e-9)
         graph = csr_matrix((arc, net.conn_to, net.conn_indptr), shape=(net.num_edges, net.num_edges))
@@ -557,7 +557,7 @@ class Planner:
 
     def _edge_times(self, path: CandidatePath, snapshot: Snapshot) -> list[float]:
         cost = edge_costs(self.network, snapshot)[path.edges]
-        cost[-1] -= float(signal_wait(self.network, snapshot)[path.edges[-1]])  # arriving crosses no junction
+        cost[-1] -= float(junction_costs(self.network, snapshot)[path.edges[-1]])  # arriving crosses no junction
         return [float(c) for c in cost]
 
     def _plan_answer(

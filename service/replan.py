@@ -15,8 +15,9 @@ not off the route, and an unknown position (None) is no evidence of a deviation.
 
 **ETA** (``eta_degraded``): the remaining route is the trip's edges from the vehicle's current
 edge on (``remaining_edges``). Its ETA is the sum of the live edge costs (``models.paths.edge_costs``:
-travel time plus the expected signal wait, except on the last edge, which crosses no junction, as
-in ``CandidatePath.actual_time``), and its ideal time the sum of free-flow times. It is degraded
+travel time plus the junction at its end, signal wait and crossing, except on the last edge, which
+crosses no junction, as in ``CandidatePath.actual_time``), and its ideal time the free-flow time of
+the same edges and junctions (``models.paths.free_flow_route_time``). It is degraded
 when
 
     ETA > ideal × (1 + margin)   and   ETA > planned ETA × (1 + margin)
@@ -49,7 +50,7 @@ import numpy as np
 from models.behaviour import BehaviourEstimator
 from models.errors import RouteQueryError
 from models.network import RoadNetwork
-from models.paths import edge_costs, signal_wait
+from models.paths import edge_costs, free_flow_route_time, junction_costs
 from models.preferences import ATTRIBUTES, VOCABULARY, edge_attribute_codes
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
@@ -120,9 +121,9 @@ def remaining_eta(remaining: Sequence[str] | Sequence[int], snapshot: Snapshot, 
     """(ETA, ideal time) in seconds of the remaining edges in this snapshot (module docstring)."""
     indices = _edge_indices(remaining, network)
     cost = edge_costs(network, snapshot)
-    last_wait = float(signal_wait(network, snapshot)[indices[-1]])
-    eta = float(cost[indices].sum()) - last_wait
-    ideal = float(network.free_flow_time[indices].sum())
+    last_junction = float(junction_costs(network, snapshot)[indices[-1]])  # arriving crosses no junction
+    eta = float(cost[indices].sum()) - last_junction
+    ideal = free_flow_route_time(network, indices)
     return eta, ideal
 
 

@@ -87,7 +87,7 @@ class RouteGeometry(_Response):
     geometry_crs: Literal["lonlat", "xy"]
     length_m: float
     ideal_time_s: float
-    """This route's free-flow seconds (length / speed limit, no junction time)."""
+    """This route's free-flow seconds (length / speed limit, and the junctions' free-flow crossing)."""
     best_ideal_time_s: float
     """Ti of the request: the least free-flow seconds to the destination over any route; the
     reward's time term compares ``eta_s`` with it."""

@@ -18,7 +18,7 @@ cycles (``models.travel_time.TravelTimeSmoother``), as the service does; a reset
 ``smoothing_warmup_s`` of simulation, read every request interval, before the first request.
 
 The ideal time Ti of a request is the request's, not the candidate's: the least free-flow time
-(length / speed limit summed, no junction or signal time) of any allowed route from the source to
+(length / speed limit summed, with the junctions' free-flow crossing and no signal wait) of any allowed route from the source to
 the destination, so r_t = 1 − erf(|Ti − Ta| / Ti) compares every candidate with the same best
 case, and a longer route that merely flows freely is not mistaken for a fast one.
 """

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +69,38 @@ def test_loads_grid_with_stable_indices(grid_net: Path) -> None:
     assert np.all(net.tls_link_index[net.signalised] >= 0)
     assert np.all(net.tls_link_index[~net.signalised] == -1)
     np.testing.assert_allclose(net.free_flow_time, net.length / net.speed_limit)
+
+
+def test_junction_crossing_is_the_mean_free_flow_time_on_the_internal_lanes(grid_net: Path, tmp_path: Path) -> None:
+    net = RoadNetwork.from_net_xml(grid_net)
+    # Independently, from the XML: every connection leaving a road has a chain of internal lanes
+    # (via, then the internal lane's own connection's via), each length / speed.
+    root = ET.parse(grid_net).getroot()
+    lanes = {lane.get("id"): lane for lane in root.iter("lane")}
+    next_via = {f"{c.get('from')}_{c.get('fromLane')}": c.get("via") for c in root.iter("connection") if c.get("from").startswith(":")}
+    per_edge: dict[str, list[float]] = {}
+    for c in root.iter("connection"):
+        if c.get("from").startswith(":") or not c.get("via"):
+            continue
+        seconds, via = 0.0, c.get("via")
+        while via:
+            lane = lanes[via]
+            seconds += float(lane.get("length")) / float(lane.get("speed"))
+            via = next_via.get(via)
+        per_edge.setdefault(c.get("from"), []).append(seconds)
+    expected = np.array([np.mean(per_edge.get(e, [0.0])) for e in net.edge_ids])
+    np.testing.assert_allclose(net.junction_crossing_s, expected)
+    # A grid junction's turns take a few seconds on 150 m blocks.
+    assert 0.5 < float(np.median(net.junction_crossing_s)) < 10.0
+    assert not net.junction_crossing_s.flags.writeable
+    # They are static attributes: a net whose internal lanes are slower is another network.
+    slower = tmp_path / "slower.net.xml"
+    text = grid_net.read_text()
+    internal = re.compile(r'(<lane id=":[^"]*"[^>]*speed=")([0-9.]+)(")')
+    slower.write_text(internal.sub(lambda m: f"{m.group(1)}{float(m.group(2)) / 2:.2f}{m.group(3)}", text))
+    other = RoadNetwork.from_net_xml(slower)
+    assert other.fingerprint != net.fingerprint
+    assert float(other.junction_crossing_s.sum()) > 1.9 * float(net.junction_crossing_s.sum())
 
 
 def test_fingerprint_is_stable_and_sensitive(grid_net: Path, tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ import pytest
 
 from models.errors import (
     EdgerouteError,
+    NetworkError,
     RouteQueryError,
     SnapshotFormatError,
     SnapshotMismatchError,
@@ -420,7 +421,7 @@ class LineGraphReference:
     """Independent edge-based Dijkstra: networkx's line graph of the junction multigraph (a node
     per edge, an arc per pair of edges meeting at a junction) minus the turns the network forbids.
 
-    An arc a→b costs b's travel time plus a's signal wait (crossing a's end junction), a virtual
+    An arc a→b costs b's travel time plus a's signal wait and junction crossing (a's end junction), a virtual
     source reaches each edge leaving the source at that edge's travel time, and each edge into the
     destination reaches a virtual target for free: the documented model, written the other way
     round from the generator's (which charges an arc with the edge it leaves).
@@ -439,6 +440,7 @@ class LineGraphReference:
         self.graph.remove_edges_from([(a, b) for a, b in list(self.graph.edges()) if (a[2], b[2]) not in allowed])
         self.travel = snapshot.travel_time.astype(np.float64)
         self.wait = np.where(network.signalised & (snapshot.signal_state != SIGNAL_GREEN), snapshot.time_to_green, 0.0)
+        self.wait = self.wait + network.junction_crossing_s
 
     def fastest(self, source: int, destination: int, weight: str = "time") -> float:
         """Least cost from source to destination (inf when the turns allow no path)."""
@@ -500,7 +502,9 @@ def check_candidates(
                 assert len(set(junctions.tolist())) == len(junctions), "alternative revisits a junction"
             again = generator.path_from_edges(edges.tolist(), snapshot)
             assert again.actual_time == pytest.approx(path.actual_time)
-            assert again.ideal_time == pytest.approx(float(network.free_flow_time[edges].sum()))
+            # Ti: free flow on the edges and through every junction but the last edge's.
+            crossed = network.junction_crossing_s[edges[:-1]].sum()
+            assert again.ideal_time == pytest.approx(float(network.free_flow_time[edges].sum() + crossed))
         times = [p.actual_time for p in paths]
         assert times == sorted(times)
         assert paths[0].actual_time == pytest.approx(fastest, rel=1e-9)
@@ -588,6 +592,36 @@ def test_candidates_on_the_full_lust_map(lust_network: RoadNetwork) -> None:
     # a junction twice (and stays exact, as check_candidates asserted).
     loops = [generator.candidates(int(s), int(d), snapshot, k=1)[0].junctions for s, d in banned_pairs.tolist()]
     assert any(len(set(j.tolist())) < len(j) for j in loops)
+
+
+def test_junction_crossings_are_paid_at_every_edge_but_the_last(hand) -> None:
+    base, _ = hand
+    # Crossing A takes 1 s, B 8 s (a slow turn), C 2 s; D is only arrived at.
+    crossing = np.zeros(base.num_edges)
+    crossing[[EA, AB, AB2, AC]] = [1.0, 8.0, 8.0, 2.0]
+    network = dataclasses.replace(base, junction_crossing_s=crossing)
+    generator = CandidateGenerator(network)
+    snapshot = hand_snapshot(network)
+    # A→D over AB, BD: 12 + 11 s driving and B's 8 s: Ta 31 s; AC, CD: 25 + 21 + 2 = 48 s.
+    # Ti: 10 + 10 + 8 = 28 s and 20 + 20 + 2 = 42 s.
+    paths = generator.candidates(A, D, snapshot, k=2)
+    assert [edge_list(p) for p in paths] == [[AB, BD], [AC, CD]]
+    assert times(paths[0]) == pytest.approx((31, 0, 28, 400))
+    assert times(paths[1]) == pytest.approx((48, 0, 42, 600))
+    assert generator.ideal_time(A, D) == pytest.approx(28.0)
+    assert generator.ideal_time(E, D) == pytest.approx(10.0 + 1.0 + 28.0)
+    assert generator.ideal_time_from_edge(EA, D) == pytest.approx(39.0)
+    # Arriving crosses nothing: A→B is AB alone, 12 s, Ti 10 s.
+    assert times(generator.candidates(A, B, snapshot, k=1)[0]) == pytest.approx((12, 0, 10, 200))
+    # The crossing is part of the junction's cost, beside the signal wait.
+    np.testing.assert_allclose(
+        edge_costs(network, hand_snapshot(network, ab_red_for=30.0)) - edge_costs(base, hand_snapshot(base)),
+        [38.0, 0, 2.0, 0, 8.0, 1.0],
+    )
+    with pytest.raises(NetworkError, match="junction_crossing_s must hold one value per edge"):
+        dataclasses.replace(base, junction_crossing_s=np.zeros(3))
+    with pytest.raises(NetworkError, match="finite, non-negative"):
+        dataclasses.replace(base, junction_crossing_s=np.full(base.num_edges, -1.0))
 
 
 def test_ideal_time_is_the_least_free_flow_time_of_any_route_by_hand(hand) -> None:

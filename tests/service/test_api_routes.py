@@ -106,13 +106,21 @@ def test_free_flow_without_live_state_is_stale_and_congestion_changes_the_eta(ap
     assert answer["snapshot"]["stale"] is True and answer["snapshot"]["seq"] == 0
     assert any("free-flow" in d for d in answer["degraded"])
     free = Snapshot.free_flow(api.network, seq=7)
-    jammed = Snapshot(**{**{f: getattr(free, f) for f in ("seq", "sim_time", "wall_time", "fingerprint", "occupancy", "vehicle_count", "future_usage", "signal_state", "time_to_green")},
-                         "mean_speed": free.mean_speed / 4, "travel_time": free.travel_time * 4})
+    # A thousand vehicles on every edge at a quarter of its limit: the vehicle-weighted average
+    # (models.travel_time) is (1000 · v/4 + 0.1 · v) / 1000.1 = 0.25007 · v.
+    crowded = np.full(api.network.num_edges, 1000, dtype=free.vehicle_count.dtype)
+    jammed = Snapshot(**{**{f: getattr(free, f) for f in ("seq", "sim_time", "wall_time", "fingerprint", "occupancy", "future_usage", "signal_state", "time_to_green")},
+                         "vehicle_count": crowded, "mean_speed": free.mean_speed / 4, "travel_time": free.travel_time * 4})
     api.feed(jammed)
     slow = api.client.post("/v1/routes", json=route_body(api), headers=UNBOUND).json()
     assert slow["snapshot"]["seq"] == 7 and slow["snapshot"]["stale"] is False and slow["degraded"] == []
-    # Every edge takes four times its free-flow time (plus any signal wait).
-    assert slow["route"]["eta_s"] >= 4 * slow["route"]["ideal_time_s"] * (1 - 1e-5)
+    # Every edge takes 1 / 0.25007 = 3.9989 times its free-flow time; the junctions' free-flow
+    # crossing (the rest of ideal_time_s) is paid as it is, plus any signal wait.
+    index = api.network.edge_index
+    roads = float(api.network.free_flow_time[[index[e] for e in slow["route"]["edges"]]].sum())
+    crossings = slow["route"]["ideal_time_s"] - roads
+    assert crossings >= 0
+    assert slow["route"]["eta_s"] >= (1000.1 / 250.1 * roads + crossings) * (1 - 1e-5)
 
 
 def test_route_errors_are_problems(api: Api) -> None:

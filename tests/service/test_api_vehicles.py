@@ -133,10 +133,14 @@ def test_eta_trigger_on_a_new_snapshot_pushes_a_plan_to_streaming_vehicles(api: 
         # travel times (models.travel_time) have caught up with it.
         later = api.resources.live.snapshot().sim_time + 3600.0
         free = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1, sim_time=later)
+        # Those are averaged over the vehicles on each edge, so the jam has some.
+        route = [api.network.edge_index[e] for e in first["route"]["edges"]]
         speed = np.asarray(free.mean_speed, dtype=np.float64).copy()
-        speed[[api.network.edge_index[e] for e in first["route"]["edges"]]] /= 5.0
+        speed[route] /= 5.0
+        vehicles = np.asarray(free.vehicle_count).copy()
+        vehicles[route] = 20
         api.feed(Snapshot(seq=free.seq, sim_time=free.sim_time, wall_time=time.time(), fingerprint=free.fingerprint,
-                          occupancy=free.occupancy, vehicle_count=free.vehicle_count, mean_speed=speed,
+                          occupancy=free.occupancy, vehicle_count=vehicles, mean_speed=speed,
                           travel_time=api.network.length / speed, future_usage=free.future_usage,
                           signal_state=free.signal_state, time_to_green=free.time_to_green))  # fmt: skip
         plan = ws.receive_json()

@@ -239,7 +239,11 @@ def test_plan_is_a_connected_route_chosen_by_argmax_q(planner: Planner, models: 
         assert plan.candidates[chosen[0]]["edges"] == plan.edges
         assert plan.eta == pytest.approx(plan.candidates[chosen[0]]["eta"])
         assert sum(plan.edge_times) == pytest.approx(plan.eta, rel=1e-9)
-        assert plan.ideal_time == pytest.approx(float(network.free_flow_time[[network.edge_index[e] for e in plan.edges]].sum()))
+        route = np.array([network.edge_index[e] for e in plan.edges])
+        # Ti of the route: free flow on its edges and through the junctions between them.
+        crossed = float(network.junction_crossing_s[route[:-1]].sum())
+        assert crossed > 0
+        assert plan.ideal_time == pytest.approx(float(network.free_flow_time[route].sum()) + crossed)
         assert plan.length_m == pytest.approx(float(network.length[[network.edge_index[e] for e in plan.edges]].sum()))
         assert 1 <= len(plan.candidates) <= 4
         etas = [c["eta"] for c in plan.candidates]
