@@ -86,6 +86,27 @@ def most_satisfying_policy(preference: PreferenceVector, name: str) -> Policy:
     return greedy_reward_policy(RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), preference, name=f"most-satisfying[{name}]")
 
 
+def within_budget_policy(preference: PreferenceVector, name: str, budget: float) -> Policy:
+    """The most satisfying candidate (r_p alone) among those whose Ta is within ``budget`` of the
+    fastest candidate's: what satisfaction a preference model could gain if it had to keep its
+    routes about as fast as the generic model's (the fastest one is always allowed)."""
+
+    def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
+        satisfaction = candidate_rewards(
+            RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), env.network, req.snapshot, req.candidates,
+            ideal_time=req.ideal_time, preference=preference,
+        )  # fmt: skip
+        limit = req.candidates[0].actual_time * (1.0 + budget)
+        allowed = np.array([path.actual_time <= limit for path in req.candidates])
+        return req.candidates[int(np.argmax(np.where(allowed, satisfaction, -np.inf)))]
+
+    return Policy(within_budget_name(name, budget), choose, preference=preference)
+
+
+def within_budget_name(name: str, budget: float) -> str:
+    return f"most-satisfying-within-{budget:.0%}[{name}]"
+
+
 def _qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
     net = RouteQNetwork(QNetConfig.from_dict(bundle.manifest.architecture))
     net.load_state_dict(bundle.state_dict)
@@ -309,6 +330,7 @@ def evaluate(
         greedy_reward_policy(RewardWeights.PREFERENCE, pref, name=f"greedy-best-of-k[{name}]") for name, pref in preferences.items()
     ]
     policies += [most_satisfying_policy(pref, name) for name, pref in preferences.items()]
+    policies += [within_budget_policy(pref, name, REALIZED_WITHIN_OF_GENERIC) for name, pref in preferences.items()]
     report: dict[str, object] = {
         "scenario": scenario.root.name,
         "fingerprint": scenario.network.fingerprint,
@@ -408,7 +430,14 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             reachable = f"; most satisfying of the K candidates, the bound: {ceiling['satisfaction_improvement_vs_generic'][name]:.0%}" if ceiling else ""
             check(period, f"{name}: satisfaction gain over generic", gain, f">= {margin:.0%} (paper{reachable})", gain >= margin)
             ratio = model["realized_time_mean_s"] / generic["realized_time_mean_s"] - 1.0
-            check(period, f"{name}: realized travel time against generic", ratio, f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%}", ratio <= REALIZED_WITHIN_OF_GENERIC)
+            budgeted = stats.get(within_budget_name(name, REALIZED_WITHIN_OF_GENERIC))
+            trade = (
+                f" (most satisfying candidate within +{REALIZED_WITHIN_OF_GENERIC:.0%} of the fastest Ta: "
+                f"{budgeted['satisfaction_improvement_vs_generic'][name]:+.0%} satisfaction, "
+                f"{budgeted['realized_time_mean_s'] / generic['realized_time_mean_s'] - 1.0:+.0%} realized)"
+                if budgeted else ""
+            )
+            check(period, f"{name}: realized travel time against generic", ratio, f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%}{trade}", ratio <= REALIZED_WITHIN_OF_GENERIC)
         greedy = stats.get("greedy-best-of-k")
         if generic and greedy:
             check(period, "generic: mean reward (generic weights) at least greedy best-of-K's", generic["mean_reward_generic_weights"],

@@ -52,6 +52,8 @@ def report() -> dict[str, Any]:
                                                reward_pref={"dpm-v1": 0.55, "dpm-v2": 0.72}),
             # the most satisfying candidate: 0.625 / 0.5 - 1 = +25 % for dpm-v1
             "most-satisfying[dpm-v1]": policy(0.7, 0.3, 170.0, {"dpm-v1": 0.625, "dpm-v2": 0.7}, {"dpm-v1": 0.25, "dpm-v2": 0.0}),
+            # the most satisfying candidate within 10 % of the fastest Ta: +3 % for dpm-v2 at 147 / 140 - 1 = +5 %
+            "most-satisfying-within-10%[dpm-v2]": policy(0.8, 0.5, 147.0, {"dpm-v1": 0.5, "dpm-v2": 0.721}, {"dpm-v1": 0.0, "dpm-v2": 0.03}),
         }},
     }  # fmt: skip
 
@@ -79,6 +81,11 @@ def test_goal_checks_on_worked_numbers() -> None:
     # Likewise the most satisfying of the K candidates bounds a preference model's gain; dpm-v2 has no such row.
     assert checks["dpm-v1: satisfaction gain over generic"]["bound"] == ">= 17% (paper; most satisfying of the K candidates, the bound: 25%)"
     assert checks["dpm-v2: satisfaction gain over generic"]["bound"] == ">= 7% (paper)"
+    # The realized-time goal quotes what satisfaction a 10 % time budget leaves, where it was measured.
+    assert checks["dpm-v2: realized travel time against generic"]["bound"] == (
+        "<= +10% (most satisfying candidate within +10% of the fastest Ta: +3% satisfaction, +5% realized)"
+    )
+    assert checks["dpm-v1: realized travel time against generic"]["bound"] == "<= +10%"
     # Without a paired comparison in the report, the bound is greedy's mean alone.
     assert checks["generic: mean reward (generic weights) at least greedy best-of-K's"]["bound"] == ">= 0.860"
 

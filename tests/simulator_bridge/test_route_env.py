@@ -156,11 +156,19 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
 
     report = evaluate(scenario, [bundle, loaded], tmp_path / "eval", periods=("afternoon",), seeds=1, env_config=SMALL, progress=False)
     stats = report["periods"]["afternoon"]
-    assert set(stats) >= {"shortest-distance", "fastest", "greedy-best-of-k", "generic", "dpm-v1", "greedy-best-of-k[dpm-v1]", "most-satisfying[dpm-v1]"}
+    assert set(stats) >= {"shortest-distance", "fastest", "greedy-best-of-k", "generic", "dpm-v1", "greedy-best-of-k[dpm-v1]", "most-satisfying[dpm-v1]",
+                          "most-satisfying-within-10%[dpm-v1]"}
     # The most satisfying candidate's gain is the bound quoted on the satisfaction goal.
     ceiling = stats["most-satisfying[dpm-v1]"]["satisfaction_improvement_vs_generic"]["dpm-v1"]
     bounds = {c["goal"]: c["bound"] for c in report["goals"]}
     assert bounds["dpm-v1: satisfaction gain over generic"] == f">= 17% (paper; most satisfying of the K candidates, the bound: {ceiling:.0%})"
+    # The realized-time goal quotes the most satisfying candidate within a 10 % time budget.
+    budgeted = stats["most-satisfying-within-10%[dpm-v1]"]
+    trade = budgeted["realized_time_mean_s"] / stats["generic"]["realized_time_mean_s"] - 1.0
+    assert bounds["dpm-v1: realized travel time against generic"] == (
+        f"<= +10% (most satisfying candidate within +10% of the fastest Ta: "
+        f"{budgeted['satisfaction_improvement_vs_generic']['dpm-v1']:+.0%} satisfaction, {trade:+.0%} realized)"
+    )
     for name, s in stats.items():
         assert s["requests"] == SMALL.requests_per_episode, name
         assert 0.0 <= s["mean_reward_generic_weights"] <= 1.0
