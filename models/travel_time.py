@@ -56,7 +56,7 @@ phase and a green phase weigh alike, while a jam that builds up shows within a c
 
 FREE_FLOW_PRIOR_VEHICLES = 0.1
 """ε: the weight, in vehicles, of the speed limit in each edge's average. A tenth of a vehicle: one
-vehicle's measurement outweighs it for 2τ after the vehicle has left."""
+vehicle's measurement outweighs it for τ·ln 10 = 2.3τ (about 3.5 minutes) after the vehicle has left."""
 
 
 class TravelTimeSmoother:
