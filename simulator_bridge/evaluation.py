@@ -69,38 +69,41 @@ def fastest_policy() -> Policy:
     return Policy("fastest", lambda env, req: req.candidates[0])
 
 
-def greedy_reward_policy(weights: RewardWeights, preference: PreferenceVector | None = None, name: str = "greedy-best-of-k") -> Policy:
-    """Best of the K candidates by the immediate reward the model is trained on: what learning must beat."""
+def greedy_reward_policy(
+    weights: RewardWeights,
+    preference: PreferenceVector | None = None,
+    name: str = "greedy-best-of-k",
+    time_budget: float | None = None,
+) -> Policy:
+    """Best of the K candidates by the immediate reward the model is trained on: what learning must beat.
+    With ``time_budget``, only the candidates whose Ta is within that fraction of the fastest's compete
+    (the fastest always does)."""
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
         totals = candidate_rewards(weights, env.network, req.snapshot, req.candidates, ideal_time=req.ideal_time, preference=preference)
+        if time_budget is not None:
+            limit = req.candidates[0].actual_time * (1.0 + time_budget)
+            totals = np.where([path.actual_time <= limit for path in req.candidates], totals, -np.inf)
         return req.candidates[int(np.argmax(totals))]
 
     return Policy(name, choose, preference=preference)
+
+
+SATISFACTION_ONLY = RewardWeights(satisfaction=1.0, time=0.0, flow=0.0)
 
 
 def most_satisfying_policy(preference: PreferenceVector, name: str) -> Policy:
     """The candidate with the highest r_p under ``preference``, whatever its time: the most
     satisfaction a policy choosing among the same K candidates can reach on these requests (up to
     the small changes in traffic that each policy's own routed vehicles make)."""
-    return greedy_reward_policy(RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), preference, name=f"most-satisfying[{name}]")
+    return greedy_reward_policy(SATISFACTION_ONLY, preference, name=f"most-satisfying[{name}]")
 
 
 def within_budget_policy(preference: PreferenceVector, name: str, budget: float) -> Policy:
-    """The most satisfying candidate (r_p alone) among those whose Ta is within ``budget`` of the
-    fastest candidate's: what satisfaction a preference model could gain if it had to keep its
-    routes about as fast as the generic model's (the fastest one is always allowed)."""
-
-    def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
-        satisfaction = candidate_rewards(
-            RewardWeights(satisfaction=1.0, time=0.0, flow=0.0), env.network, req.snapshot, req.candidates,
-            ideal_time=req.ideal_time, preference=preference,
-        )  # fmt: skip
-        limit = req.candidates[0].actual_time * (1.0 + budget)
-        allowed = np.array([path.actual_time <= limit for path in req.candidates])
-        return req.candidates[int(np.argmax(np.where(allowed, satisfaction, -np.inf)))]
-
-    return Policy(within_budget_name(name, budget), choose, preference=preference)
+    """The most satisfying candidate among those whose Ta is within ``budget`` of the fastest
+    candidate's: what satisfaction a preference model could gain if it had to keep its routes about
+    as fast as the generic model's."""
+    return greedy_reward_policy(SATISFACTION_ONLY, preference, name=within_budget_name(name, budget), time_budget=budget)
 
 
 def within_budget_name(name: str, budget: float) -> str:
