@@ -6,6 +6,13 @@ traffic and the same requests (the requests are drawn on free-flow times, indepe
 choices): two evaluations of the same bundles give the same report. After the last request
 the simulation runs on until the routed vehicles arrive, which gives their realized travel time.
 
+Realized travel time is tripinfo's ``duration``: from the vehicle's insertion into the network to
+its arrival (``TripTimes.duration_s``). SUMO inserts a routed vehicle only once its first road has
+room, and the wait before that is tripinfo's ``departDelay``, reported beside it: a vehicle that
+asks the service for a route is already on the road, so that wait belongs to the simulation's
+insertion rather than to the route. The realized-time goals also quote the time from the request
+to the arrival, delay included.
+
 Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
 how much slower than the best free-flow route each policy's route is expected to be. The route's
 own free-flow time is kept too (``route_ideal_time``): |Ta − Ti(route)| is the delay a route meets
@@ -165,7 +172,8 @@ class RequestRecord:
     satisfaction: dict[str, float] = field(default_factory=dict)
     satisfied_share: dict[str, float] = field(default_factory=dict)
     reward_preference: dict[str, float] = field(default_factory=dict)  # total reward under ω_pref and each preference
-    realized_time: float | None = None
+    realized_time: float | None = None  # tripinfo's duration: insertion to arrival
+    depart_delay: float | None = None  # tripinfo's departDelay: request to insertion
     edges: tuple[int, ...] = ()
     index: int = 0  # position of the request in its episode: the same request for every policy
 
@@ -219,7 +227,8 @@ def run_policy_episode(
     env.drain(DRAIN_LIMIT_S)
     for record in records:
         times = env.simulation.arrivals.get(record.vehicle_id)
-        record.realized_time = None if times is None else times[1] - times[0]
+        if times is not None:
+            record.realized_time, record.depart_delay = times.duration_s, times.depart_delay_s
     return records
 
 
@@ -273,8 +282,10 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
         rs = [r for r in records if r.policy == name]
         diff = [abs(r.actual_time - r.ideal_time) for r in rs]
         delay = [abs(r.actual_time - r.route_ideal_time) for r in rs]
-        realized = [r.realized_time for r in rs if r.realized_time is not None]
-        planned = [r.actual_time for r in rs if r.realized_time is not None]
+        arrived = [r for r in rs if r.realized_time is not None and r.depart_delay is not None]
+        realized = [r.realized_time for r in arrived]
+        delays = [r.depart_delay for r in arrived]
+        planned = [r.actual_time for r in arrived]
         out[name] = {
             "requests": len(rs),
             "mean_reward_generic_weights": float(np.mean([r.reward_generic for r in rs])),
@@ -290,6 +301,9 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             "decision_ms_p99": _pct([r.decision_ms for r in rs], 99),
             "realized_time_mean_s": float(np.mean(realized)) if realized else float("nan"),
             "realized_time_median_s": _pct(realized, 50),
+            "depart_delay_mean_s": float(np.mean(delays)) if delays else float("nan"),
+            "delayed_departure_share": float(np.mean([d > 0 for d in delays])) if delays else float("nan"),
+            "request_to_arrival_mean_s": float(np.mean(realized) + np.mean(delays)) if realized else float("nan"),
             "arrived_share": len(realized) / len(rs),
             # How far the ETA planned on (Ta) is from what the vehicles then drove, over the arrived ones.
             "realized_over_eta": float(np.sum(realized) / np.sum(planned)) if realized else float("nan"),
@@ -385,14 +399,15 @@ def _write_records(path: Path, records: list[RequestRecord]) -> None:
         w = csv.writer(fh)
         w.writerow(
             ["policy", "period", "seed", "vehicle_id", "source", "destination", "ideal_time", "actual_time", "length_m",
-             "route_ideal_time", "reward_generic", "decision_ms", "realized_time"] + [f"satisfaction[{p}]" for p in prefs]
+             "route_ideal_time", "reward_generic", "decision_ms", "realized_time", "depart_delay"] + [f"satisfaction[{p}]" for p in prefs]
             + [f"reward[{p}]" for p in prefs]
         )  # fmt: skip
         for r in records:
             w.writerow(
                 [r.policy, r.period, r.seed, r.vehicle_id, r.source, r.destination, f"{r.ideal_time:.2f}", f"{r.actual_time:.2f}",
                  f"{r.length_m:.1f}", f"{r.route_ideal_time:.2f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
-                 "" if r.realized_time is None else f"{r.realized_time:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
+                 "" if r.realized_time is None else f"{r.realized_time:.1f}",
+                 "" if r.depart_delay is None else f"{r.depart_delay:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
                 + [f"{r.reward_preference[p]:.4f}" for p in prefs]
             )  # fmt: skip
     tmp.replace(path)
@@ -423,7 +438,9 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             check(period, "generic: mean |Ta-Ti(route)| (the route's own delay) better than shortest distance", gain,
                   f">= {TIME_DIFF_GAIN_GOAL:.0%}", gain >= TIME_DIFF_GAIN_GOAL)
             check(period, "generic: realized travel time (s) below shortest distance's", generic["realized_time_mean_s"],
-                  f"< {shortest['realized_time_mean_s']:.1f}", generic["realized_time_mean_s"] < shortest["realized_time_mean_s"])
+                  f"< {shortest['realized_time_mean_s']:.1f} (from the request, with the departure delay: "
+                  f"{generic['request_to_arrival_mean_s']:.1f} against {shortest['request_to_arrival_mean_s']:.1f})",
+                  generic["realized_time_mean_s"] < shortest["realized_time_mean_s"])
         for name, margin in PAPER_SATISFACTION_GAIN.items():
             model = stats.get(name)
             if not (model and generic):
@@ -433,14 +450,17 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             reachable = f"; most satisfying of the K candidates, the bound: {ceiling['satisfaction_improvement_vs_generic'][name]:.0%}" if ceiling else ""
             check(period, f"{name}: satisfaction gain over generic", gain, f">= {margin:.0%} (paper{reachable})", gain >= margin)
             ratio = model["realized_time_mean_s"] / generic["realized_time_mean_s"] - 1.0
+            from_request = model["request_to_arrival_mean_s"] / generic["request_to_arrival_mean_s"] - 1.0
             budgeted = stats.get(within_budget_name(name, REALIZED_WITHIN_OF_GENERIC))
             trade = (
-                f" (most satisfying candidate within +{REALIZED_WITHIN_OF_GENERIC:.0%} of the fastest Ta: "
+                f"; most satisfying candidate within +{REALIZED_WITHIN_OF_GENERIC:.0%} of the fastest Ta: "
                 f"{budgeted['satisfaction_improvement_vs_generic'][name]:+.0%} satisfaction, "
-                f"{budgeted['realized_time_mean_s'] / generic['realized_time_mean_s'] - 1.0:+.0%} realized)"
+                f"{budgeted['realized_time_mean_s'] / generic['realized_time_mean_s'] - 1.0:+.0%} realized"
                 if budgeted else ""
             )
-            check(period, f"{name}: realized travel time against generic", ratio, f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%}{trade}", ratio <= REALIZED_WITHIN_OF_GENERIC)
+            check(period, f"{name}: realized travel time against generic", ratio,
+                  f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%} (from the request, with the departure delay: {from_request:+.0%}{trade})",
+                  ratio <= REALIZED_WITHIN_OF_GENERIC)
         greedy = stats.get("greedy-best-of-k")
         if generic and greedy:
             check(period, "generic: mean reward (generic weights) at least greedy best-of-K's", generic["mean_reward_generic_weights"],
@@ -474,22 +494,25 @@ def render_markdown(report: dict[str, object]) -> str:
     lines += [
         "Ti is the request's ideal time (the least free-flow time between its junctions, the reward's Ti); Ti(route) is the",
         "chosen route's own free-flow time, so |Ta − Ti(route)| is the delay it meets. Ta is the estimate planned on;",
-        "realized is SUMO's arrival minus departure of the routed vehicle; realized / Ta sums both over the vehicles",
-        "that arrived: how far the ETA planned on is from what they drove.",
+        "realized is tripinfo's duration of the routed vehicle, from its insertion into the network to its arrival;",
+        "realized / Ta sums both over the vehicles that arrived: how far the ETA planned on is from what they drove.",
+        "Depart delay is tripinfo's departDelay, the wait for room on the first road before the insertion (mean over",
+        "the arrived vehicles; the share that waited at all in brackets).",
         "",
     ]
     for period, stats in report["periods"].items():  # type: ignore[union-attr]
         prefs = sorted(next(iter(stats.values()))["satisfaction"])
         lines += [f"## {period}", ""]
         head = ("| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest | "
-                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | realized / Ta | arrived | decision ms |")
-        lines += [head, "|" + "---|" * 11]
+                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | realized / Ta | depart delay s | arrived | decision ms |")
+        lines += [head, "|" + "---|" * 12]
         for name, s in stats.items():
             lines.append(
                 f"| {name} | {s['mean_reward_generic_weights']:.3f} | {s['time_diff_median_s']:.1f} | {s['time_diff_p80_s']:.1f} | "
                 f"{s.get('time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['route_time_diff_median_s']:.1f} | "
                 f"{s.get('route_time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | "
-                f"{s.get('realized_over_eta', float('nan')):.2f} | {s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
+                f"{s.get('realized_over_eta', float('nan')):.2f} | {s['depart_delay_mean_s']:.1f} ({s['delayed_departure_share']:.0%}) | "
+                f"{s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
             )
         if prefs:
             lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic [{p}] | reward [{p}]" for p in prefs) + " |"]

@@ -42,7 +42,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import libsumo
 import numpy as np
@@ -53,6 +53,29 @@ from simulator_bridge.demand import load_lust_profile
 
 if TYPE_CHECKING:
     from simulator_bridge.scenario import Scenario
+
+class TripTimes(NamedTuple):
+    """When a vehicle added through ``Simulation.add_vehicle`` was asked for, entered the network and arrived.
+
+    SUMO inserts a vehicle only where its first edge has room, so on a jammed road it waits off
+    the network first. tripinfo reports that wait as ``departDelay`` and the trip as ``duration``,
+    from the insertion to the arrival.
+    """
+
+    requested_s: float
+    departed_s: float
+    arrived_s: float
+
+    @property
+    def duration_s(self) -> float:
+        """tripinfo's ``duration``: the travel time on the network, insertion to arrival."""
+        return self.arrived_s - self.departed_s
+
+    @property
+    def depart_delay_s(self) -> float:
+        """tripinfo's ``departDelay``: how long the vehicle waited to be inserted."""
+        return self.departed_s - self.requested_s
+
 
 EDGE_VARIABLES = (
     libsumo.LAST_STEP_OCCUPANCY,
@@ -351,9 +374,11 @@ class Simulation:
         self.seed = int(seed)
         self.extra_args = tuple(extra_args)
         self.next_seq = 1
-        # Vehicles added through add_vehicle: id -> insertion time, then id -> (insertion, arrival).
+        # Vehicles added through add_vehicle: id -> time added, and id -> insertion once SUMO inserts it;
+        # then id -> TripTimes in arrivals.
         self._tracked: dict[str, float] = {}
-        self.arrivals: dict[str, tuple[float, float]] = {}
+        self._inserted: dict[str, float] = {}
+        self.arrivals: dict[str, TripTimes] = {}
         self._started = False
         self._route_cache: dict[str, _RouteEntry] = {}
         self._vehicles = _VehicleTally(self.network.num_edges)
@@ -427,7 +452,7 @@ class Simulation:
         self._after_load()
 
     def add_vehicle(self, vehicle_id: str, edge_ids: Sequence[str], *, type_id: str | None = None) -> None:
-        """Insert a vehicle now that drives exactly ``edge_ids``; its arrival time lands in ``arrivals``.
+        """Insert a vehicle now that drives exactly ``edge_ids``; its ``TripTimes`` land in ``arrivals``.
 
         ``type_id`` defaults to the scenario's vehicle-type distribution, so routed vehicles
         drive like the background traffic.
@@ -475,6 +500,7 @@ class Simulation:
         self._route_cache.clear()
         # A load discards every vehicle, so arrivals of the previous run no longer apply.
         self._tracked.clear()
+        self._inserted.clear()
         self.arrivals = {}
         self._vehicles = _VehicleTally(self.network.num_edges)
         self._stepped_since_load = False
@@ -524,19 +550,25 @@ class Simulation:
             if departed:
                 self._subscribe_vehicles(departed)
             if self._tracked:
-                self._record_arrivals()
+                self._record_trips(departed)
 
     @property
     def tracked_vehicles(self) -> int:
         """Vehicles added through ``add_vehicle`` that have not arrived yet."""
         return len(self._tracked)
 
-    def _record_arrivals(self) -> None:
-        now = float(libsumo.simulation.getTime())
+    def _record_trips(self, departed: Sequence[str]) -> None:
+        # getTime() has already moved on to the next step; tripinfo stamps departures and
+        # arrivals with the time of the step in which they happened.
+        step_time = float(libsumo.simulation.getTime()) - self.step_length
+        for vehicle_id in departed:
+            if vehicle_id in self._tracked:
+                self._inserted[vehicle_id] = step_time
         for vehicle_id in libsumo.simulation.getArrivedIDList():
-            depart = self._tracked.pop(vehicle_id, None)
-            if depart is not None:
-                self.arrivals[vehicle_id] = (depart, now)
+            requested = self._tracked.pop(vehicle_id, None)
+            if requested is not None:
+                departed_s = self._inserted.pop(vehicle_id, requested)
+                self.arrivals[vehicle_id] = TripTimes(requested, departed_s, step_time)
 
     # ---- reading state -------------------------------------------------------------------------
 

@@ -18,8 +18,11 @@ def policy(
     vs_generic: dict[str, float],
     route_gain: float = 0.0,
     reward_pref: dict[str, float] | None = None,
+    depart_delay: float = 0.0,
 ) -> dict[str, Any]:
     return {
+        "depart_delay_mean_s": depart_delay, "delayed_departure_share": 0.5 if depart_delay else 0.0,
+        "request_to_arrival_mean_s": realized + depart_delay,
         "mean_reward_generic_weights": reward, "time_diff_improvement_vs_shortest": time_gain, "realized_time_mean_s": realized,
         "route_time_diff_improvement_vs_shortest": route_gain, "route_time_diff_median_s": 1.5,
         "satisfaction": satisfaction, "satisfaction_improvement_vs_generic": vs_generic,
@@ -33,19 +36,20 @@ def report() -> dict[str, Any]:
     return {
         "scenario": "hand", "seeds": 1, "requests_per_episode": 1, "bundles": ["generic@1", "dpm-v1@1", "dpm-v2@1"],
         "periods": {"afternoon": {
-            "shortest-distance": policy(0.60, 0.0, 150.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
+            # Insertion waits: 20 s for shortest distance, 10 s generic, none for dpm-v1, 5 s dpm-v2.
+            "shortest-distance": policy(0.60, 0.0, 150.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}, depart_delay=20.0),
             "fastest": policy(0.84, 0.55, 138.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
             "greedy-best-of-k": policy(0.86, 0.70, 170.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
             # 0.50 better in |Ta-Ti| (>= 0.46), 0.40 in the route's own delay (< 0.46), realized
             # 140 s < 150 s, reward 0.85 < greedy's 0.86
-            "generic": policy(0.85, 0.50, 140.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}, route_gain=0.40),
+            "generic": policy(0.85, 0.50, 140.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}, route_gain=0.40, depart_delay=10.0),
             # satisfaction 0.6 / 0.5 - 1 = +20 % >= 17 %; realized 150 / 140 - 1 = +7.1 % <= 10 %;
             # reward under its weights 0.70 >= greedy[dpm-v1]'s 0.69
             "dpm-v1": policy(0.80, 0.40, 150.0, {"dpm-v1": 0.6, "dpm-v2": 0.7}, {"dpm-v1": 0.20, "dpm-v2": 0.0},
                              reward_pref={"dpm-v1": 0.70, "dpm-v2": 0.60}),
             # satisfaction +5 % < 7 %; realized 160 / 140 - 1 = +14.3 % > 10 %; reward 0.71 < greedy[dpm-v2]'s 0.72
             "dpm-v2": policy(0.80, 0.40, 160.0, {"dpm-v1": 0.5, "dpm-v2": 0.735}, {"dpm-v1": 0.0, "dpm-v2": 0.05},
-                             reward_pref={"dpm-v1": 0.55, "dpm-v2": 0.71}),
+                             reward_pref={"dpm-v1": 0.55, "dpm-v2": 0.71}, depart_delay=5.0),
             "greedy-best-of-k[dpm-v1]": policy(0.8, 0.4, 150.0, {"dpm-v1": 0.59, "dpm-v2": 0.7}, {"dpm-v1": 0.18, "dpm-v2": 0.0},
                                                reward_pref={"dpm-v1": 0.69, "dpm-v2": 0.60}),
             "greedy-best-of-k[dpm-v2]": policy(0.8, 0.4, 150.0, {"dpm-v1": 0.5, "dpm-v2": 0.74}, {"dpm-v1": 0.0, "dpm-v2": 0.06},
@@ -81,11 +85,18 @@ def test_goal_checks_on_worked_numbers() -> None:
     # Likewise the most satisfying of the K candidates bounds a preference model's gain; dpm-v2 has no such row.
     assert checks["dpm-v1: satisfaction gain over generic"]["bound"] == ">= 17% (paper; most satisfying of the K candidates, the bound: 25%)"
     assert checks["dpm-v2: satisfaction gain over generic"]["bound"] == ">= 7% (paper)"
+    # Realized is tripinfo's duration; the bounds also quote the time from the request, with the
+    # insertion wait: generic 140 + 10 = 150 s against shortest distance's 150 + 20 = 170 s, dpm-v1
+    # 150 + 0 = 150 s (+0 % against 150 s), dpm-v2 160 + 5 = 165 s (+10 %).
+    assert checks["generic: realized travel time (s) below shortest distance's"]["bound"] == (
+        "< 150.0 (from the request, with the departure delay: 150.0 against 170.0)"
+    )
     # The realized-time goal quotes what satisfaction a 10 % time budget leaves, where it was measured.
     assert checks["dpm-v2: realized travel time against generic"]["bound"] == (
-        "<= +10% (most satisfying candidate within +10% of the fastest Ta: +3% satisfaction, +5% realized)"
+        "<= +10% (from the request, with the departure delay: +10%; "
+        "most satisfying candidate within +10% of the fastest Ta: +3% satisfaction, +5% realized)"
     )
-    assert checks["dpm-v1: realized travel time against generic"]["bound"] == "<= +10%"
+    assert checks["dpm-v1: realized travel time against generic"]["bound"] == "<= +10% (from the request, with the departure delay: +0%)"
     # Without a paired comparison in the report, the bound is greedy's mean alone.
     assert checks["generic: mean reward (generic weights) at least greedy best-of-K's"]["bound"] == ">= 0.860"
 
@@ -137,13 +148,17 @@ def test_summary_pairs_each_model_with_its_greedy_request_by_request() -> None:
 
 
 def test_realized_over_eta_sums_the_arrived_vehicles_only() -> None:
-    def record(actual: float, realized: float | None) -> RequestRecord:
-        return RequestRecord("fastest", "evening", 1, "v", 0, 1, 10.0, actual, 100.0, 10.0, 0.5, 1.0, realized_time=realized)
+    def record(actual: float, realized: float | None, delay: float | None) -> RequestRecord:
+        return RequestRecord("fastest", "evening", 1, "v", 0, 1, 10.0, actual, 100.0, 10.0, 0.5, 1.0, realized_time=realized, depart_delay=delay)
 
     # (15 + 45) / (10 + 20) = 2.0; the vehicle that never arrived (Ta 100 s) is left out of both sums.
-    stats = summarise([record(10.0, 15.0), record(20.0, 45.0), record(100.0, None)], {})
+    stats = summarise([record(10.0, 15.0, 0.0), record(20.0, 45.0, 4.0), record(100.0, None, None)], {})
     assert stats["fastest"]["realized_over_eta"] == pytest.approx(2.0)
     assert stats["fastest"]["arrived_share"] == pytest.approx(2 / 3)
+    # Insertion waits 0 and 4 s: mean 2 s, one of the two waited; from the request 30 + 2 = 32 s.
+    assert stats["fastest"]["depart_delay_mean_s"] == pytest.approx(2.0)
+    assert stats["fastest"]["delayed_departure_share"] == pytest.approx(0.5)
+    assert stats["fastest"]["request_to_arrival_mean_s"] == pytest.approx(32.0)
 
 
 def test_report_markdown_lists_the_goals_and_names_the_misses() -> None:

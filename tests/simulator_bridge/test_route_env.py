@@ -62,8 +62,8 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
         # Each routed vehicle really drove its route to the end in SUMO.
         assert set(routed) <= set(env.simulation.arrivals)
         for vid in routed:
-            depart, arrive = env.simulation.arrivals[vid]
-            assert arrive > depart
+            trip = env.simulation.arrivals[vid]
+            assert trip.arrived_s > trip.departed_s >= trip.requested_s
         with pytest.raises(ValueError, match="not a valid candidate"):
             env.reset(seed=12)
             env.step(99)
@@ -103,7 +103,7 @@ def test_a_seed_repeats_the_background_traffic_whatever_ran_before(scenario: Sce
             rewards.append(reward)
         env.drain(900.0)
         # Vehicle ids carry the episode number; the trip a request made is what must repeat.
-        realized = {vid.rsplit(".", 1)[-1]: arrive - depart for vid, (depart, arrive) in env.simulation.arrivals.items()}
+        realized = {vid.rsplit(".", 1)[-1]: trip.arrived_s - trip.requested_s for vid, trip in env.simulation.arrivals.items()}
         return occupancy, rewards, realized
 
     try:
@@ -165,8 +165,9 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     # The realized-time goal quotes the most satisfying candidate within a 10 % time budget.
     budgeted = stats["most-satisfying-within-10%[dpm-v1]"]
     trade = budgeted["realized_time_mean_s"] / stats["generic"]["realized_time_mean_s"] - 1.0
+    from_request = stats["dpm-v1"]["request_to_arrival_mean_s"] / stats["generic"]["request_to_arrival_mean_s"] - 1.0
     assert bounds["dpm-v1: realized travel time against generic"] == (
-        f"<= +10% (most satisfying candidate within +10% of the fastest Ta: "
+        f"<= +10% (from the request, with the departure delay: {from_request:+.0%}; most satisfying candidate within +10% of the fastest Ta: "
         f"{budgeted['satisfaction_improvement_vs_generic']['dpm-v1']:+.0%} satisfaction, {trade:+.0%} realized)"
     )
     for name, s in stats.items():
@@ -181,6 +182,11 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     rows = list(csv.DictReader((tmp_path / "eval" / "requests.csv").open()))
     assert len(rows) == len(stats) * SMALL.requests_per_episode
     assert np.isfinite([float(r["realized_time"]) for r in rows if r["realized_time"]]).all()
+    # Realized time starts at the insertion; the time from the request adds the wait for it.
+    for name, s in stats.items():
+        assert s["depart_delay_mean_s"] >= 0.0, name
+        assert s["request_to_arrival_mean_s"] == pytest.approx(s["realized_time_mean_s"] + s["depart_delay_mean_s"]), name
+    assert all(float(r["depart_delay"]) >= 0.0 for r in rows if r["realized_time"])
     # The preference reward of each row, from its parts: r_generic = 0.7 r_t + 0.3 r_f gives r_f,
     # and r[dpm-v1] = 0.6 r_p + 0.3 r_t + 0.1 r_f.
     for r in rows:

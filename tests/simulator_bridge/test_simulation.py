@@ -178,6 +178,35 @@ def test_reload_restarts_the_period_in_the_same_process(scenario: Scenario) -> N
         assert sim.seed == 4 and sim.sim_time == scenario.begin_time("morning")
 
 
+def test_trip_times_are_what_sumo_tripinfo_reports(scenario: Scenario, tmp_path: Path) -> None:
+    """Twelve vehicles asked for at once on one road: SUMO inserts them one by one as room opens,
+    so most wait; ``arrivals`` must say what tripinfo says, departDelay and duration included."""
+    import xml.etree.ElementTree as ET
+
+    tripinfo = tmp_path / "tripinfo.xml"
+    first_road = scenario.network.edge_ids[0]
+    with Simulation(scenario, "morning", extra_args=("--tripinfo-output", str(tripinfo))) as sim:
+        asked_at = sim.sim_time
+        for n in range(12):
+            sim.add_vehicle(f"probe.{n}", [first_road])
+        for _ in range(600):
+            sim.step(1.0)
+            if sim.tracked_vehicles == 0:
+                break
+        trips = dict(sim.arrivals)
+    assert set(trips) == {f"probe.{n}" for n in range(12)}
+    reported = {e.get("id"): e for e in ET.parse(tripinfo).getroot().iter("tripinfo") if e.get("id", "").startswith("probe.")}
+    assert set(reported) == set(trips)
+    for vehicle_id, trip in trips.items():
+        info = reported[vehicle_id]
+        assert trip.requested_s == asked_at
+        assert trip.departed_s == pytest.approx(float(info.get("depart")))
+        assert trip.arrived_s == pytest.approx(float(info.get("arrival")))
+        assert trip.duration_s == pytest.approx(float(info.get("duration")))
+        assert trip.depart_delay_s == pytest.approx(float(info.get("departDelay")))
+    assert sum(trip.depart_delay_s > 0 for trip in trips.values()) >= 6  # the case under test: most waited
+
+
 def test_one_simulation_per_process(scenario: Scenario) -> None:
     with Simulation(scenario, "morning") as sim:
         with pytest.raises(RuntimeError, match="already running"):
