@@ -54,6 +54,7 @@ from simulator_bridge.demand import load_lust_profile
 if TYPE_CHECKING:
     from simulator_bridge.scenario import Scenario
 
+
 class TripTimes(NamedTuple):
     """When a vehicle added through ``Simulation.add_vehicle`` was asked for, entered the network and arrived.
 

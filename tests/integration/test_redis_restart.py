@@ -112,9 +112,12 @@ def test_routes_survive_a_redis_restart_stale_then_fresh_and_nothing_is_lost(def
 
             redis.start()
             failures = fleet.publish_failures
+            # A worker that reconnects within stale_after_s of its last snapshot may answer fresh on
+            # that one before the next arrives, so wait for a snapshot published after the restart.
             back = poll_routes(
                 fleet, client, body,
-                lambda a: not a["snapshot"]["stale"] and a["model"]["id"] == "dpm-restart" and a["trip"]["registered"],
+                lambda a: not a["snapshot"]["stale"] and a["snapshot"]["seq"] > last["snapshot"]["seq"]
+                and a["model"]["id"] == "dpm-restart" and a["trip"]["registered"],
                 within_s=15.0,
             )[-1]  # fmt: skip
             assert fleet.publish_failures == failures  # every publish since the restart went through
