@@ -48,6 +48,14 @@ class DQNConfig:
     learning_rate: float = 5e-4
     """Adam step size. Larger than CleanRL's Atari 2.5e-4: the network is small and the targets,
     with a small γ, are close to plain rewards in [0, 1], so they move little between updates."""
+    learning_rate_end: float | None = None
+    """Adam step size after ``learning_rate_decay_updates`` gradient steps, reached linearly from
+    ``learning_rate``; None keeps the step size constant (CleanRL's choice). A falling step size
+    lets the Q-values settle on the mean of noisy TD targets instead of following the latest
+    batches: the continuation value of a request barely depends on the candidate taken, so what a
+    constant step size leaves there is noise."""
+    learning_rate_decay_updates: int = 0
+    """Gradient steps over which the step size falls to ``learning_rate_end``, then stays there."""
     gamma: float = 0.5
     """Discount γ of the TD target r + γ max_a' Q_target(s', a'). Requests are mostly independent:
     each comes from another driver with its own source and destination, and the chosen route
@@ -93,7 +101,7 @@ class DQNConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"DQNConfig.{name} must be a positive integer, got {value!r}")
-        for name in ("learning_starts", "exploration_steps"):
+        for name in ("learning_starts", "exploration_steps", "learning_rate_decay_updates"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise ValueError(f"DQNConfig.{name} must be an integer >= 0, got {value!r}")
@@ -111,6 +119,9 @@ class DQNConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok:
                 raise ValueError(f"DQNConfig.{name} must be a finite number {what}, got {value!r}")
+        end = self.learning_rate_end
+        if end is not None and (isinstance(end, bool) or not isinstance(end, (int, float)) or not math.isfinite(end) or not 0 < end <= self.learning_rate):
+            raise ValueError(f"DQNConfig.learning_rate_end must be None or a finite number in (0, learning_rate], got {end!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -351,6 +362,13 @@ class DQNAgent:
     def qnet_config(self) -> QNetConfig:
         return self.q_network.config
 
+    def learning_rate_at(self, updates: int) -> float:
+        """Adam's step size for the gradient step after ``updates`` earlier ones."""
+        c = self.config
+        if c.learning_rate_end is None:
+            return c.learning_rate
+        return linear_schedule(c.learning_rate, c.learning_rate_end, c.learning_rate_decay_updates, updates)
+
     def epsilon_at(self, step: int) -> float:
         """ε at environment step ``step`` of the linear decay."""
         c = self.config
@@ -398,6 +416,8 @@ class DQNAgent:
         self.optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.q_network.parameters(), self.config.max_grad_norm)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate_at(self.updates)
         self.optimizer.step()
         self.updates += 1
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 from models.bundle import load_bundle
@@ -26,6 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument("--period", default="morning")
         p.add_argument("--eval-every", type=int, default=30)
         p.add_argument("--gamma", type=float, default=DQNConfig.gamma, help="discount of the TD target, in [0, 1); 0 learns the one-step reward")
+        p.add_argument(
+            "--learning-rate-end", type=float, default=None,
+            help="anneal Adam's step size linearly to this over the run's gradient steps (default: constant)",
+        )  # fmt: skip
         p.add_argument("--id", dest="bundle_id", default=None, help="bundle id (default: generic / the model name)")
         p.add_argument("--no-progress", action="store_true")
         if kind == "preference":
@@ -78,6 +83,14 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed, batch_size=16, train_frequency=2, gamma=args.gamma,
             epsilon_start=args.epsilon_start, exploration_steps=3_000, learning_starts=300,
         )
+    if args.learning_rate_end is not None:
+        # Over the gradient steps that --episodes allows, so the schedule is a function of the arguments.
+        steps = args.episodes * EnvConfig().requests_per_episode
+        updates = max(0, steps - dqn.learning_starts) // dqn.train_frequency
+        try:
+            dqn = replace(dqn, learning_rate_end=args.learning_rate_end, learning_rate_decay_updates=updates)
+        except ValueError as exc:
+            raise EdgerouteError(f"--learning-rate-end: {exc}") from None
     config = TrainConfig(
         bundle_id=bundle_id,
         weights=weights,

@@ -209,6 +209,9 @@ def test_agent_epsilon_and_train_schedule() -> None:
         ("tau", 0.0, r"tau must be a finite number in \(0, 1\]"),
         ("epsilon_end", 1.5, r"epsilon_end must be a finite number in \[0, 1\]"),
         ("learning_starts", -1, "learning_starts must be an integer >= 0"),
+        ("learning_rate_end", 1e-3, r"learning_rate_end must be None or a finite number in \(0, learning_rate\]"),
+        ("learning_rate_end", 0.0, r"learning_rate_end must be None or a finite number in \(0, learning_rate\]"),
+        ("learning_rate_decay_updates", -1, "learning_rate_decay_updates must be an integer >= 0"),
     ],
 )
 def test_config_rejects_bad_values(field: str, value: object, message: str) -> None:
@@ -338,6 +341,23 @@ def test_an_update_scores_only_the_taken_candidates_and_steps_as_the_full_pass_w
     assert info["loss"] == pytest.approx(loss.item(), rel=1e-5)
     for (name, mine), theirs in zip(agents[0].q_network.named_parameters(), reference.q_network.parameters()):
         assert torch.allclose(mine, theirs, atol=1e-6), name
+
+
+def test_learning_rate_anneals_linearly_over_the_updates(builder: FeatureBuilder) -> None:
+    rng = np.random.default_rng(9)
+    obs, answer = bandit_observation(builder, rng)
+    batch = _one_transition_batch(obs, answer, 1.0, obs, True)
+    # 1e-3 falling to 1e-4 over 4 updates: 1e-3, 7.75e-4, 5.5e-4, 3.25e-4, then 1e-4 for good.
+    agent = DQNAgent(DQNConfig(learning_rate=1e-3, learning_rate_end=1e-4, learning_rate_decay_updates=4, seed=0), SMALL_NET)
+    used = []
+    for _ in range(6):
+        agent.update(batch)
+        used.append(agent.optimizer.param_groups[0]["lr"])
+    assert used == pytest.approx([1e-3, 7.75e-4, 5.5e-4, 3.25e-4, 1e-4, 1e-4])
+    # Without an end the step size stays what it was (CleanRL's constant schedule).
+    constant = DQNAgent(DQNConfig(learning_rate=1e-3, seed=0), SMALL_NET)
+    constant.update(batch)
+    assert constant.optimizer.param_groups[0]["lr"] == 1e-3 and constant.learning_rate_at(10**6) == 1e-3
 
 
 def test_target_network_syncs_every_n_updates(builder: FeatureBuilder) -> None:
