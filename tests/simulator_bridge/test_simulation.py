@@ -369,3 +369,10 @@ def test_cli_bridge_publishes_to_redis(default_scenario_dir: Path, redis_url: st
     scenario = Scenario.load(default_scenario_dir)
     assert latest.seq == 10 and latest.sim_time == scenario.begin_time("morning") + 30
     assert latest.fingerprint == scenario.network.fingerprint
+
+
+def test_cli_train_with_a_bad_learning_rate_end_is_a_one_line_error(default_scenario_dir: Path, tmp_path: Path, capsys) -> None:
+    code, err = _cli(["train", "generic", "--scenario", str(default_scenario_dir), "--out", str(tmp_path), "--learning-rate-end", "1.0"], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and "--learning-rate-end" in err and "(0, learning_rate]" in err
+    assert not any(tmp_path.iterdir())  # refused before any training wrote a file
