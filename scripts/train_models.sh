@@ -7,12 +7,13 @@
 #   SCENARIO=scenarios/bench-lust-crop NAME=lust-crop scripts/train_models.sh
 #
 # Budgets are wall-clock minutes on the 2-core dev machine; override with GENERIC_MIN / PREF_MIN.
-# GENERIC_EPISODES / PREF_EPISODES cap the episodes (default 2000, so the budget decides). Adam's
-# step size anneals linearly to LR_END (default 5e-5; "none" keeps it constant) over the gradient
-# steps the episode cap allows, so the cap must be the episodes the run will reach.
+# GENERIC_EPISODES / PREF_EPISODES cap the episodes (default 2000, so the budget decides). With
+# LR_END set, Adam's step size anneals linearly to it over the gradient steps the episode cap
+# allows, so the cap must then be the episodes the run will reach (default: none, a constant step).
 # The shipped bundles (feature spec 5, annealed) were trained both scenarios side by side with
-#   GENERIC_EPISODES=270 PREF_EPISODES=90 GENERIC_MIN=90 PREF_MIN=90 scripts/train_models.sh
-#   SCENARIO=scenarios/bench-lust-crop NAME=lust-crop GENERIC_EPISODES=360 PREF_EPISODES=120 GENERIC_MIN=90 PREF_MIN=90 scripts/train_models.sh
+#   LR_END=5e-5 GENERIC_EPISODES=270 PREF_EPISODES=90 GENERIC_MIN=90 PREF_MIN=90 scripts/train_models.sh
+#   SCENARIO=scenarios/bench-lust-crop NAME=lust-crop LR_END=5e-5 GENERIC_EPISODES=360 PREF_EPISODES=120 \
+#     GENERIC_MIN=90 PREF_MIN=90 scripts/train_models.sh
 # SKIP_GENERIC=1 reuses runs/$NAME/generic.bundle.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,7 +25,7 @@ GENERIC_MIN=${GENERIC_MIN:-30}
 PREF_MIN=${PREF_MIN:-15}
 GENERIC_EPISODES=${GENERIC_EPISODES:-2000}
 PREF_EPISODES=${PREF_EPISODES:-2000}
-LR_END=${LR_END:-5e-5}
+LR_END=${LR_END:-none}
 LR_ARGS=()
 if [ "$LR_END" != none ]; then LR_ARGS=(--learning-rate-end "$LR_END"); fi
 mkdir -p "$RUNS"
