@@ -584,7 +584,7 @@ class CandidateGenerator:
             edges=edges,
             junctions=junctions,
             length_m=float(net.length[edges].sum()),
-            ideal_time=float(net.free_flow_time[edges].sum()) + crossing_s,
+            ideal_time=free_flow_route_time(net, edges),
             actual_time=float(travel[edges].sum()) + wait_s + crossing_s,
             signal_wait=wait_s,
         )
