@@ -83,9 +83,10 @@ def _run(args: argparse.Namespace) -> int:
             seed=args.seed, batch_size=16, train_frequency=2, gamma=args.gamma,
             epsilon_start=args.epsilon_start, exploration_steps=3_000, learning_starts=300,
         )
+    env = EnvConfig()
     if args.learning_rate_end is not None:
         # Over the gradient steps that --episodes allows, so the schedule is a function of the arguments.
-        steps = args.episodes * EnvConfig().requests_per_episode
+        steps = args.episodes * env.requests_per_episode
         updates = max(0, steps - dqn.learning_starts) // dqn.train_frequency
         try:
             dqn = replace(dqn, learning_rate_end=args.learning_rate_end, learning_rate_decay_updates=updates)
@@ -100,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         period=args.period,
         seed=args.seed,
-        env=EnvConfig(),
+        env=env,
     )
     result = train(scenario, config, args.out, dqn=dqn, init_from=init, progress=not args.no_progress)
     print(
