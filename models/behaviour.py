@@ -41,7 +41,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -95,11 +95,35 @@ class BehaviourThresholds:
     traversals (8 % of them) and with them the wrong traffic answers; 0.5 and 0.7 also drop 19-25 % of
     traversals that were mostly fine, and with them evidence for the map attributes."""
 
+    def __post_init__(self) -> None:
+        # A NaN threshold compares False everywhere (the indicator never fires) and a min share of
+        # 0 makes the score 0/0 = NaN, which is not >= 1: both would label everyone normal silently.
+        checks = (
+            ("harsh_acceleration_mps2", lambda v: v > 0, "> 0"),
+            ("harsh_braking_mps2", lambda v: v < 0, "< 0 (a deceleration)"),
+            ("sharp_turn_mps2", lambda v: v > 0, "> 0 (it is compared with abs(lateral acceleration))"),
+            ("short_headway_s", lambda v: v > 0, "> 0"),
+            ("headway_min_speed_mps", lambda v: v >= 0, ">= 0"),
+            ("speeding_factor", lambda v: v > 0, "> 0"),
+            ("event_min_share", lambda v: 0 < v <= 1, "in (0, 1] (the score divides by it)"),
+            ("state_min_share", lambda v: 0 < v <= 1, "in (0, 1] (the score divides by it)"),
+            ("free_speed_mps", lambda v: v >= 0, ">= 0"),
+            ("min_free_share", lambda v: 0 <= v <= 1, "in [0, 1] (0 disables the uninformative label)"),
+        )
+        _check_numbers("BehaviourThresholds", self, checks)
+
     @property
     def min_shares(self) -> np.ndarray:
         """Minimum share per indicator, in ``INDICATORS`` order."""
         e, s = self.event_min_share, self.state_min_share
         return np.array([e, e, e, s, s])
+
+
+def _check_numbers(owner: str, config: object, checks: tuple[tuple[str, Callable[[float], bool], str], ...]) -> None:
+    for name, ok, what in checks:
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+            raise ValueError(f"{owner}.{name} must be a finite number {what}, got {value!r}")
 
 
 def sample_indicators(
@@ -330,6 +354,20 @@ class EstimatorConfig:
     """The estimate is ``ready`` only once the window spans this long; before that it says normal."""
     min_expected_normal: float = 0.5
     """``diverges_from`` fires when the profile expects normal driving with at least this probability."""
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("window_s", lambda v: v > 0, "> 0"),
+            ("min_window_s", lambda v: v >= 0, ">= 0"),
+            ("min_expected_normal", lambda v: 0 <= v <= 1, "in [0, 1] (a probability)"),
+        )
+        _check_numbers("EstimatorConfig", self, checks)
+        # The window never spans more than window_s, so a longer minimum would never be ready.
+        if self.min_window_s > self.window_s:
+            raise ValueError(
+                f"EstimatorConfig.min_window_s ({self.min_window_s!r}) must not exceed window_s ({self.window_s!r}): "
+                "the window never spans longer than window_s, so the estimate would never be ready"
+            )
 
 
 @dataclass(frozen=True)

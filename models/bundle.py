@@ -4,7 +4,8 @@ No pickle anywhere: the manifest is JSON checked by a strict schema, the weights
 (a JSON header plus raw tensor bytes). ``load_bundle`` checks, in order, and stops at the first
 failure with a message that says what is wrong:
 
-1. the archive: a readable zip with exactly the two members, each under its size limit;
+1. the archive: a readable zip with exactly the two members, each under its size limit, unencrypted
+   and stored or compressed in a method this Python reads;
 2. the manifest: JSON, the schema (unknown or missing fields, bounds), the format version;
 3. the weights: safetensors that parse, with exactly the tensor names, shapes and dtypes that the
    manifest's architecture builds, and only finite values;
@@ -15,10 +16,9 @@ from __future__ import annotations
 
 import io
 import json
-import math
-import os
-import tempfile
+import lzma
 import zipfile
+import zlib
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -27,6 +27,7 @@ from typing import Literal
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from models.atomic_write import write_atomic
 from models.errors import EdgerouteError
 
 FORMAT_VERSION = 1
@@ -99,8 +100,8 @@ def expected_tensors(architecture: dict[str, object]) -> dict[str, tuple[tuple[i
     from models.qnet import QNetConfig, RouteQNetwork
 
     try:
-        config = QNetConfig(**architecture)  # type: ignore[arg-type]
-    except (TypeError, ValueError) as exc:  # unknown keys raise TypeError, bad values ValueError
+        config = QNetConfig.from_dict(architecture)
+    except (TypeError, ValueError) as exc:  # from_dict names unknown keys; __post_init__ bad values
         raise BundleError(f"manifest architecture does not describe a RouteQNetwork: {exc}") from None
     # On the meta device the layers get shapes but no storage, so a manifest that claims a huge
     # architecture cannot make the loader allocate it.
@@ -110,7 +111,7 @@ def expected_tensors(architecture: dict[str, object]) -> dict[str, tuple[tuple[i
 
 
 def save_bundle(path: str | Path, manifest: BundleManifest, state_dict: dict[str, torch.Tensor]) -> Path:
-    """Write the archive atomically (temp file, then rename).
+    """Write the archive atomically (temp file, fsync, then rename).
 
     The archive is run through the loader's checks first, so a bundle that could not be loaded
     (wrong tensors, a preference bundle without its vector, ...) raises ``BundleError`` here and
@@ -126,15 +127,7 @@ def save_bundle(path: str | Path, manifest: BundleManifest, state_dict: dict[str
         zf.writestr(WEIGHTS_NAME, weights)
     load_bundle_bytes(buf.getvalue())
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a bundle is meant to be shipped and read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, buf.getvalue(), mode=0o644)  # a bundle is meant to be shipped and read by others
     return path
 
 
@@ -158,10 +151,37 @@ def _read_members(data: bytes) -> tuple[bytes, bytes]:
                 raise BundleError(f"bundle lacks {name}")
             if infos[name].file_size > limit:
                 raise BundleError(f"{name} is {infos[name].file_size} bytes; the limit is {limit}")
-        try:
-            return zf.read(MANIFEST_NAME), zf.read(WEIGHTS_NAME)
-        except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise BundleError(f"bundle archive is corrupt: {exc}") from None
+            if infos[name].flag_bits & _ZIP_ENCRYPTED_FLAG:
+                raise BundleError(
+                    f"bundle member {name} is encrypted; bundles are read without a password, "
+                    "so write the archive unencrypted (as save_bundle does)"
+                )
+            if infos[name].compress_type not in _READABLE_COMPRESSION:
+                raise BundleError(
+                    f"bundle member {name} uses zip compression method {infos[name].compress_type}, which this "
+                    "node cannot read; write the archive with deflate or no compression (as save_bundle does)"
+                )
+        return _read_member(zf, MANIFEST_NAME), _read_member(zf, WEIGHTS_NAME)
+
+
+# Bit 0 of a zip entry's general-purpose flags marks it encrypted (PKWARE APPNOTE 4.4.4).
+_ZIP_ENCRYPTED_FLAG = 0x1
+_READABLE_COMPRESSION = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA})
+
+
+def _read_member(zf: zipfile.ZipFile, name: str) -> bytes:
+    try:
+        return zf.read(name)
+    # A damaged member surfaces as whatever its decompressor raises (zlib.error for deflate,
+    # LZMAError, OSError for bzip2), a CRC or header mismatch as BadZipFile; RuntimeError and
+    # NotImplementedError are zipfile's answer to an encryption flag or a compression method it
+    # cannot handle that slipped past the checks above (e.g. only in the local header, or a
+    # decompressor module missing from this Python).
+    except (zipfile.BadZipFile, OSError, EOFError, zlib.error, lzma.LZMAError, RuntimeError, NotImplementedError) as exc:
+        raise BundleError(
+            f"bundle archive is corrupt: {name} cannot be extracted ({type(exc).__name__}: {exc}); "
+            "re-download or re-export the bundle"
+        ) from None
 
 
 def _parse_manifest(raw: bytes) -> BundleManifest:
@@ -249,10 +269,12 @@ def load_bundle_bytes(
             PreferenceVector.from_dict({**(manifest.attribute_vector or {}), "priorities": list(manifest.priorities)})
         except PreferenceError as exc:
             raise BundleError(f"bundle {manifest.ref} attribute_vector/priorities: {exc}") from None
-    if not math.isclose(
-        manifest.reward_weights.satisfaction + manifest.reward_weights.time + manifest.reward_weights.flow, 1.0, abs_tol=1e-6
-    ):
-        raise BundleError(f"bundle {manifest.ref} reward weights do not sum to 1")
+    from models.rewards import RewardWeights
+
+    try:
+        RewardWeights.from_dict(manifest.reward_weights.model_dump())
+    except ValueError as exc:  # its messages start "reward weights ..."
+        raise BundleError(f"bundle {manifest.ref} {exc}") from None
     return LoadedBundle(manifest=manifest, state_dict=state_dict, sha256=hashlib.sha256(data).hexdigest())
 
 

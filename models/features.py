@@ -44,11 +44,15 @@ Candidate features (``candidate_x``, one row per candidate path, from ``candidat
 time_excess           min(|Ta − Ti| / Ti, 3) / 3: the time reward's argument (Ti the request's)
 free_flow_excess      min((Ti(route) − Ti) / Ti, 3) / 3: the route's detour at free flow
 signal_wait_share     expected signal wait / Ta, 0..1
+immediate_reward      the candidate's reward r = ω_p r_p + ω_t r_t + ω_f r_f under the scoring
+                      model's own weights (and attribute vector), 0..1
 ====================  ===================================================================
 
-They are ratios of the request's own times, so they too carry no network's absolute scale. The
-message passing sees every road's travel-time *ratio* but not its seconds, so without them the
-network cannot add a path's seconds up against the request's ideal time, which is what r_t scores.
+The first three are ratios of the request's own times, and the fourth is a reward in 0..1, so
+none carries a network's absolute scale. The message passing sees every road's travel-time
+*ratio* but not its seconds, so without the ratios the network cannot add a path's seconds up
+against the request's ideal time, which is what r_t scores. With ``QNetConfig.q_adds_immediate_reward``
+the Q-value is ``immediate_reward`` plus the MLP's output, which then learns only what follows.
 
 The two request flags make the Q-value depend on where the driver goes. They sit on the first and
 last junction of every candidate, so they fall inside each candidate's changed neighbourhood and
@@ -310,7 +314,9 @@ def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int, imm
     rows = [[0.0] * NUM_CANDIDATE_FEATURES for _ in range(k)]
     for row, path in enumerate(candidates):
         actual, route_ideal, wait = float(path.actual_time), float(path.ideal_time), float(path.signal_wait)
-        # Ta may be +inf behind a standing queue of unsmoothed travel times; the ratios then clip to their top.
+        # CandidateGenerator's Ta is always finite (check_snapshot refuses non-finite travel times,
+        # edge_travel_times caps standing queues, signal_wait caps a never-green light at
+        # MAX_SIGNAL_WAIT_S); a +inf Ta from elsewhere still gives finite features, clipped to their top.
         if not (actual > 0 and math.isfinite(route_ideal) and math.isfinite(wait)):
             raise ValueError(
                 f"candidate {row} has times Ta={actual!r}, Ti(route)={route_ideal!r}, wait={wait!r}; "

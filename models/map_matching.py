@@ -69,6 +69,29 @@ class MapMatchingConfig:
     max_gap_s: float = 5.0
     """A time gap longer than this between consecutive samples starts a new, independent trace."""
 
+    def __post_init__(self) -> None:
+        # NaN passes every comparison as False and a 0 divides; either would decode silently wrong.
+        checks = (
+            ("search_radius_m", lambda v: v > 0, "> 0"),
+            ("gps_sigma_m", lambda v: v > 0, "> 0 (it divides the emission term)"),
+            ("heading_concentration", lambda v: v >= 0, ">= 0"),
+            ("successor_log_prob", lambda v: v <= 0, "<= 0 (a log-probability)"),
+            ("two_hop_log_prob", lambda v: v <= 0, "<= 0 (a log-probability)"),
+            ("disconnected_log_prob", lambda v: v <= 0, "<= 0 (a log-probability)"),
+            ("transition_scale_m", lambda v: v > 0, "> 0 (it divides the route-length term)"),
+            ("spacing_m", lambda v: v > 0, "> 0"),
+            ("min_heading_move_m", lambda v: v >= 0, ">= 0"),
+            ("max_piece_m", lambda v: v > 0, "> 0"),
+            ("max_gap_s", lambda v: v > 0, "> 0"),
+        )
+        for name, ok, what in checks:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
+                raise ValueError(f"MapMatchingConfig.{name} must be a finite number {what}, got {value!r}")
+        value = self.max_candidates
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"MapMatchingConfig.max_candidates must be a positive integer, got {value!r}")
+
 
 @dataclass(eq=False)
 class MatchResult:

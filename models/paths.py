@@ -12,6 +12,7 @@ the expected signal wait and the time on the junction's internal lanes (:func:`j
     travel(e) = min(travel_time(e), length(e) / QUEUE_DISCHARGE_SPEED_MPS)
     junction(e) = wait(e) + crossing(e)
     wait(e) = time_to_green(e)  if e is signalised and its light is not green (red or yellow)
+            = MAX_SIGNAL_WAIT_S if so, and the light will never turn green (time_to_green +inf)
             = 0                 otherwise
     crossing(e) = RoadNetwork.junction_crossing_s[e]   (free-flow seconds on the internal lanes)
 
@@ -108,22 +109,41 @@ def check_snapshot(network: RoadNetwork, snapshot: Snapshot) -> None:
         raise SnapshotMismatchError(
             f"snapshot {snapshot.seq} has {snapshot.num_edges} edges but the network has {network.num_edges}"
         )
-    for name in ("travel_time", "time_to_green"):
+    # time_to_green may be +inf: the bridge publishes it for a link that never turns green and for
+    # a light whose program it does not know (simulator_bridge.simulation.wait_after_phases), and
+    # signal_wait caps it. Only NaN and negative seconds are broken values.
+    for name, allowed, bad_kind in (
+        ("travel_time", "finite seconds", "negative or non-finite"),
+        ("time_to_green", "seconds that are not negative (+inf for a light that stays red)", "negative or NaN"),
+    ):
         values = getattr(snapshot, name)
-        bad = ~np.isfinite(values) | (values < 0)
+        bad = (~np.isfinite(values) if name == "travel_time" else np.isnan(values)) | (values < 0)
         if bad.any():
             first = int(np.flatnonzero(bad)[0])
             raise SnapshotFormatError(
-                f"snapshot {snapshot.seq} has {int(bad.sum())} negative or non-finite {name} values "
+                f"snapshot {snapshot.seq} has {int(bad.sum())} {bad_kind} {name} values "
                 f"(first on edge {network.edge_ids[first]!r}: {values[first]}); the bridge must publish "
-                "finite seconds"
+                f"{allowed}"
             )
 
 
+MAX_SIGNAL_WAIT_S = 3600.0
+"""What a signal wait of +inf (a light that never turns green, or whose program is unknown) costs.
+
+An hour is far above any real cycle (120 s is a long urban one), so the search avoids the edge
+whenever another route exists, yet finite, so Ta, the rewards and the search's arithmetic stay
+finite and an edge behind such a light is still offered when it is the only way."""
+
+
 def signal_wait(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """Expected seconds waiting at each edge's end: time_to_green where a signal is not green, else 0."""
+    """Expected seconds waiting at each edge's end: time_to_green where a signal is not green, else 0.
+
+    A time_to_green of +inf counts as ``MAX_SIGNAL_WAIT_S``; finite values are used as they are.
+    """
     waiting = network.signalised & (snapshot.signal_state != SIGNAL_GREEN)
-    return np.where(waiting, snapshot.time_to_green.astype(np.float64), 0.0)
+    to_green = snapshot.time_to_green.astype(np.float64)
+    to_green = np.where(np.isposinf(to_green), MAX_SIGNAL_WAIT_S, to_green)
+    return np.where(waiting, to_green, 0.0)
 
 
 QUEUE_DISCHARGE_SPEED_MPS = 1.0

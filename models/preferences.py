@@ -58,12 +58,14 @@ VOCABULARY: dict[str, tuple[str, ...]] = {
     "traffic": ("low", "high"),
 }
 
-# Occupancy (fraction of the edge length covered by vehicles plus their min gap, so a standing
-# queue is ~1.0) at which an edge's traffic counts as high. It is the critical occupancy of a
-# triangular fundamental diagram for an urban lane: capacity ~1,800 veh/h (0.5 veh/s) at a free
-# speed of 50 km/h (13.9 m/s) is reached at 0.5 / 13.9 = 0.036 veh/m; at 7.5 m per vehicle
-# (5 m car + 2.5 m SUMO minGap) that covers 0.036 * 7.5 = 0.27 of the lane, rounded to 0.3.
-# Above it the road is past capacity: adding vehicles lowers the flow.
+# Occupancy (the fraction of the edge's lanes covered by vehicles, without their min gaps, as the
+# bridge publishes it) at which an edge's traffic counts as high. A triangular fundamental diagram
+# for an urban lane reaches capacity (~1,800 veh/h, 0.5 veh/s, at a free speed of 50 km/h) at
+# 0.5 / 13.9 = 0.036 veh/m, an occupancy of 0.036 * 5 m = 0.18 for 5 m cars; a standing queue
+# (5 m car + 2.5 m SUMO minGap) reads 5 / 7.5 = 0.67. 0.3 is 0.06 veh/m, about 1.7 times the
+# critical density: traffic counts as high only once a road is clearly past capacity and its
+# vehicles queue, not at the capacity point itself. (It stays 0.3 because the shipped models'
+# feature spec and rewards were trained with it.)
 TRAFFIC_HIGH_OCCUPANCY = 0.3
 
 BASE_WEIGHT = 1.0

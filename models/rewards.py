@@ -108,8 +108,8 @@ def time_reward(ideal: float, actual: float) -> float:
 def flow_reward(occupancy: np.ndarray) -> float:
     """r_f = 1 − mean occupancy over all edges of the network.
 
-    Occupancies are clipped to [0, 1] first: SUMO counts a vehicle's min gap too, so a jammed
-    short edge can report slightly more than 1, and the component must stay in [0, 1].
+    Occupancies are clipped to [0, 1] first, so the component stays in [0, 1] whatever the
+    caller passes (the bridge already clips SUMO's values to 0-1).
     """
     occupancy = np.asarray(occupancy, dtype=np.float64)
     if occupancy.size == 0:
@@ -121,7 +121,7 @@ def flow_reward(occupancy: np.ndarray) -> float:
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """Weights ω of the three reward components (Eq. 3)."""
+    """Weights ω of the three reward components (Eq. 3): each >= 0, summing to 1."""
 
     satisfaction: float
     """ω_p, weight of driver satisfaction r_p."""
@@ -139,8 +139,17 @@ class RewardWeights:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise ValueError(f"reward weight {name} must be a finite number >= 0, got {value!r}")
             object.__setattr__(self, name, float(value))
-        if self.satisfaction + self.time + self.flow == 0:
-            raise ValueError("at least one reward weight must be positive")
+        total = self.satisfaction + self.time + self.flow
+        if total == 0:
+            raise ValueError("reward weights are all 0; at least one reward weight must be positive")
+        # Every component is in [0, 1], so weights summing to 1 keep r in [0, 1], which the
+        # candidate features (models.features.candidate_features) and the bundle loader rely on.
+        # math.isclose's default 1e-9 is candidate_features' tolerance on r <= 1.
+        if not math.isclose(total, 1.0):
+            raise ValueError(
+                f"reward weights do not sum to 1: satisfaction {self.satisfaction!r} + time {self.time!r} + "
+                f"flow {self.flow!r} = {total!r}; divide each by {total!r} so that they add up to 1"
+            )
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)

@@ -132,6 +132,7 @@ class Snapshot:
                     raise SnapshotFormatError(f"snapshot has unknown array {name!r}")
                 if name in arrays:
                     raise SnapshotFormatError(f"snapshot has array {name!r} twice")
+                _check_dtype(name, dtype)
                 size = np.dtype(dtype).itemsize * n
                 if offset + size > len(buf):
                     raise SnapshotFormatError(f"snapshot is truncated in array {name!r}")
@@ -158,3 +159,18 @@ class Snapshot:
         ):
             return False
         return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in fields(self) if f.name in ARRAY_FIELDS)
+
+
+def _check_dtype(name: str, dtype: object) -> None:
+    # Any other dtype would be cast silently by __post_init__ (an "<f8" occupancy read as float64
+    # and narrowed, an "<f4" vehicle_count truncated to int32), or fail later as a bare error.
+    expected = ARRAY_FIELDS[name]
+    try:
+        matches = np.dtype(dtype) == np.dtype(expected)  # type: ignore[call-overload]
+    except (TypeError, ValueError):
+        matches = False
+    if not matches:
+        raise SnapshotFormatError(
+            f"snapshot array {name!r} has dtype {dtype!r}, but the wire format needs {expected!r}; "
+            "publish snapshots with Snapshot.to_bytes from the same edgeroute version as the reader"
+        )

@@ -16,8 +16,7 @@ import gzip
 import io
 import json
 import math
-import os
-import tempfile
+import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
@@ -26,6 +25,7 @@ from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
+from models.atomic_write import open_atomic
 from models.errors import TrajectoryError
 from models.network import RoadNetwork
 
@@ -369,9 +369,31 @@ def detect_format(path: str | Path) -> str:
             return "csv"
         if suffixes[-1] in (".jsonl", ".ndjson", ".json"):
             return "jsonl"
-    with _open_text(path) as fh:
-        head = fh.read(4096).lstrip()
+    try:
+        with _open_text(path) as fh:
+            head = fh.read(4096).lstrip()
+    except _READ_ERRORS as exc:
+        raise _read_error(path, exc) from exc
     return "jsonl" if head.startswith("{") else "csv"
+
+
+# What reading a damaged, non-text or non-gzip file raises: UnicodeDecodeError for bytes that are
+# not UTF-8, BadGzipFile (an OSError) for a .gz that is not gzip, zlib.error for a gzip body whose
+# deflate stream is broken, EOFError for a truncated one.
+_READ_ERRORS = (UnicodeDecodeError, OSError, EOFError, zlib.error)
+
+
+def _read_error(path: Path, exc: BaseException) -> TrajectoryError:
+    if isinstance(exc, UnicodeDecodeError):
+        return TrajectoryError(f"{path} is not UTF-8 text ({exc}); export it as UTF-8 CSV or JSON Lines")
+    if isinstance(exc, gzip.BadGzipFile):
+        return TrajectoryError(f"cannot read {path}: it is named .gz but is not gzip data ({exc}); rename it or compress it with gzip")
+    if isinstance(exc, (zlib.error, EOFError)):
+        return TrajectoryError(
+            f"cannot read {path}: the gzip data is damaged or truncated ({type(exc).__name__}: {exc}); "
+            "compress the file again, or give it uncompressed"
+        )
+    return TrajectoryError(f"cannot read {path}: {exc}")
 
 
 def _check_columns(present: set[str], path: Path, where: str) -> None:
@@ -390,6 +412,21 @@ _Chunk = tuple[np.ndarray, dict[str, Sequence[object]], list[tuple[int, str]]]  
 
 def _csv_chunks(fh: IO[str], path: Path, chunk_rows: int) -> Iterator[_Chunk]:
     reader = csv.reader(fh)
+    # csv.Error (a field over the reader's size limit, a NUL byte, ...) is a property of the file,
+    # not a bug; one try around the whole generator costs nothing per row, unlike one per next().
+    try:
+        yield from _csv_reader_chunks(reader, path, chunk_rows)
+    except csv.Error as exc:
+        hint = (
+            "usually a double quote (\") that opens a field and is never closed makes the rest of the file one "
+            "field: close or remove it"
+            if "field larger than field limit" in str(exc)
+            else "check that the file is CSV text (see docs/trajectories.md)"
+        )
+        raise TrajectoryError(f"{path}: CSV line {reader.line_num}: {exc}; {hint}") from exc
+
+
+def _csv_reader_chunks(reader: Any, path: Path, chunk_rows: int) -> Iterator[_Chunk]:
     header: list[str] | None = None
     for row in reader:
         if row:
@@ -435,6 +472,9 @@ def _jsonl_chunks(fh: IO[str], path: Path, chunk_rows: int) -> Iterator[_Chunk]:
             except ValueError as exc:
                 wrong.append((line_no, f"not valid JSON: {exc}"))
                 continue
+            except RecursionError:  # json raises it, not ValueError, for arrays/objects nested too deeply
+                wrong.append((line_no, "not valid JSON: nested too deeply (a record is one flat object)"))
+                continue
             if not isinstance(obj, dict):
                 wrong.append((line_no, f"a JSON {type(obj).__name__}, expected one object per line"))
                 continue
@@ -468,12 +508,12 @@ def iter_trajectory_chunks(
     path = Path(path)
     if not path.is_file():
         raise TrajectoryError(f"trajectory file {path} does not exist")
-    fmt = detect_format(path)
-    if report is None:
-        report = ParseReport(path=str(path), format=fmt)
-    chunker = _csv_chunks if fmt == "csv" else _jsonl_chunks
     parser: _ChunkParser | None = None
     try:
+        fmt = detect_format(path)
+        if report is None:
+            report = ParseReport(path=str(path), format=fmt)
+        chunker = _csv_chunks if fmt == "csv" else _jsonl_chunks
         with _open_text(path) as fh:
             for lines, raw, wrong in chunker(fh, path, chunk_rows):
                 if parser is None:
@@ -483,10 +523,8 @@ def iter_trajectory_chunks(
                 report.total_rows += len(lines) + len(wrong)
                 report.bad_rows.extend(sorted(bad + wrong))
                 yield chunk
-    except UnicodeDecodeError as exc:
-        raise TrajectoryError(f"{path} is not UTF-8 text ({exc}); export it as UTF-8 CSV or JSON Lines") from exc
-    except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        raise TrajectoryError(f"cannot read {path}: {exc}") from exc
+    except _READ_ERRORS as exc:
+        raise _read_error(path, exc) from exc
 
 
 def read_trajectories(
@@ -568,7 +606,7 @@ def _float_cells(values: np.ndarray, empty_when: np.ndarray | None = None) -> li
 def write_trajectories(
     path: str | Path, records: TrajectoryRecords, network: RoadNetwork, *, positions: bool = False, chunk_rows: int = DEFAULT_CHUNK_ROWS
 ) -> Path:
-    """Write records as CSV or JSON Lines (by extension), atomically (temp file, then rename).
+    """Write records as CSV or JSON Lines (by extension), atomically (temp file, fsync, then rename).
 
     With ``positions=False`` each row carries its edge id (records must be matched); with
     ``positions=True`` it carries ``x``/``y`` instead. ``time_headway`` +inf is written as an empty
@@ -583,37 +621,35 @@ def write_trajectories(
     edge_ids = np.array(network.edge_ids, dtype=object)
     trip_ids = np.array(records.trip_ids, dtype=object)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+    # Streamed chunk by chunk into the temp file: a driver-month would double its size in memory
+    # if it were built as one string for write_atomic first.
+    with open_atomic(path, mode=0o644) as fh:
+        if fmt == "csv":
+            fh.write((",".join(names) + "\n").encode("utf-8"))
+        for start in range(0, len(records), chunk_rows):
+            part = records.take(slice(start, start + chunk_rows))
             if fmt == "csv":
-                fh.write(",".join(names) + "\n")
-            for start in range(0, len(records), chunk_rows):
-                part = records.take(slice(start, start + chunk_rows))
-                if fmt == "csv":
-                    cols = [_float_cells(getattr(part, f), np.isinf(part.time_headway) if f == TIME_HEADWAY else None)
-                            for f in REQUIRED_FIELDS]
-                    cols += [_float_cells(part.x), _float_cells(part.y)] if positions else [[_csv_cell(e) for e in edge_ids[part.edge].tolist()]]
-                    cols.append(_float_cells(part.occupancy, np.isnan(part.occupancy)))
-                    cols.append([_csv_cell(t) for t in trip_ids[part.trip].tolist()])
-                    fh.write("\n".join(map(",".join, zip(*cols))) + "\n")
-                else:
-                    for i in range(len(part)):
-                        obj: dict[str, object] = {f: float(getattr(part, f)[i]) for f in REQUIRED_FIELDS}
-                        if math.isinf(part.time_headway[i]):
-                            obj[TIME_HEADWAY] = None
-                        if positions:
-                            obj["x"], obj["y"] = float(part.x[i]), float(part.y[i])
-                        else:
-                            obj["edge"] = edge_ids[part.edge[i]]
-                        if not math.isnan(part.occupancy[i]):
-                            obj["occupancy"] = float(part.occupancy[i])
-                        obj["trip"] = trip_ids[part.trip[i]]
-                        fh.write(json.dumps(obj) + "\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+                cols = [_float_cells(getattr(part, f), np.isinf(part.time_headway) if f == TIME_HEADWAY else None)
+                        for f in REQUIRED_FIELDS]
+                cols += [_float_cells(part.x), _float_cells(part.y)] if positions else [[_csv_cell(e) for e in edge_ids[part.edge].tolist()]]
+                cols.append(_float_cells(part.occupancy, np.isnan(part.occupancy)))
+                cols.append([_csv_cell(t) for t in trip_ids[part.trip].tolist()])
+                fh.write(("\n".join(map(",".join, zip(*cols))) + "\n").encode("utf-8"))
+            else:
+                lines: list[str] = []
+                for i in range(len(part)):
+                    obj: dict[str, object] = {f: float(getattr(part, f)[i]) for f in REQUIRED_FIELDS}
+                    if math.isinf(part.time_headway[i]):
+                        obj[TIME_HEADWAY] = None
+                    if positions:
+                        obj["x"], obj["y"] = float(part.x[i]), float(part.y[i])
+                    else:
+                        obj["edge"] = edge_ids[part.edge[i]]
+                    if not math.isnan(part.occupancy[i]):
+                        obj["occupancy"] = float(part.occupancy[i])
+                    obj["trip"] = trip_ids[part.trip[i]]
+                    lines.append(json.dumps(obj) + "\n")
+                fh.write("".join(lines).encode("utf-8"))
     return path
 
 

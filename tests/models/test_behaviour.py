@@ -12,6 +12,7 @@ from models.behaviour import (
     Behaviour,
     BehaviourEstimator,
     BehaviourThresholds,
+    EstimatorConfig,
     G,
     TelemetrySample,
     behaviour_score,
@@ -276,3 +277,35 @@ def test_live_samples_from_json_like_mappings() -> None:
         est.update({"longitudinal_acceleration": 0.2, "lateral_acceleration": 0.0})
     with pytest.raises(TrajectoryError, match="not a number"):
         est.update({"timestamp": 2.0, "longitudinal_acceleration": "fast", "lateral_acceleration": 0.0})
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        # A zero min share made the score 0/0 = NaN, which is not >= 1: every traversal read normal.
+        ("event_min_share", 0.0, r"BehaviourThresholds.event_min_share must be a finite number in \(0, 1\] \(the score divides by it\), got 0.0"),
+        ("state_min_share", -0.1, r"BehaviourThresholds.state_min_share must be a finite number in \(0, 1\]"),
+        # A NaN threshold compares False everywhere: the indicator would never fire.
+        ("harsh_acceleration_mps2", math.nan, r"BehaviourThresholds.harsh_acceleration_mps2 must be a finite number > 0, got nan"),
+        ("harsh_braking_mps2", 4.4, r"BehaviourThresholds.harsh_braking_mps2 must be a finite number < 0 \(a deceleration\), got 4.4"),
+        ("min_free_share", 1.5, r"BehaviourThresholds.min_free_share must be a finite number in \[0, 1\]"),
+        ("speeding_factor", "1.1", r"BehaviourThresholds.speeding_factor must be a finite number > 0, got '1.1'"),
+    ],
+)
+def test_thresholds_that_would_mislabel_silently_are_refused(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        BehaviourThresholds(**{field: value})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"window_s": 0.0}, r"EstimatorConfig.window_s must be a finite number > 0, got 0.0"),
+        ({"min_window_s": -1.0}, r"EstimatorConfig.min_window_s must be a finite number >= 0, got -1.0"),
+        ({"min_expected_normal": math.nan}, r"EstimatorConfig.min_expected_normal must be a finite number in \[0, 1\] \(a probability\), got nan"),
+        ({"window_s": 10.0, "min_window_s": 20.0}, r"min_window_s \(20.0\) must not exceed window_s \(10.0\): .* never be ready"),
+    ],
+)
+def test_estimator_config_is_checked(changes: dict[str, float], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        EstimatorConfig(**changes)

@@ -210,6 +210,48 @@ def test_rejects_a_missing_member(missing: str) -> None:
     rejects(zip_bytes(members), f"bundle lacks {missing}")
 
 
+def _patch_entry(data: bytes, name: str, *, central: tuple[int, bytes], local: tuple[int, bytes]) -> bytes:
+    """Overwrite bytes of one member's central-directory record and local header (APPNOTE 4.3.7, 4.3.12)."""
+    raw = bytearray(data)
+    with zipfile.ZipFile(io.BytesIO(data)) as zf:
+        info = zf.getinfo(name)
+    start = 0
+    while True:
+        start = raw.index(b"PK\x01\x02", start)
+        name_len = int.from_bytes(raw[start + 28 : start + 30], "little")
+        if raw[start + 46 : start + 46 + name_len] == name.encode():
+            break
+        start += 4
+    for base, (offset, value) in ((start, central), (info.header_offset, local)):
+        raw[base + offset : base + offset + len(value)] = value
+    return bytes(raw)
+
+
+def test_rejects_a_member_whose_deflate_stream_is_corrupt() -> None:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr(MANIFEST_NAME, json.dumps(manifest_doc()))
+        zf.writestr(WEIGHTS_NAME, save_safetensors(make_weights()))
+    raw = bytearray(buf.getvalue())
+    with zipfile.ZipFile(io.BytesIO(bytes(raw))) as zf:
+        info = zf.getinfo(WEIGHTS_NAME)
+    body = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    raw[body : body + 16] = b"\xff" * 16  # an invalid deflate block type: zlib.error, not a CRC mismatch
+    rejects(bytes(raw), r"bundle archive is corrupt: weights.safetensors cannot be extracted \(error: .*\); re-download")
+
+
+def test_rejects_an_encrypted_member() -> None:
+    # General-purpose flag bit 0: central record offset 8, local header offset 6.
+    data = _patch_entry(bundle_bytes(), MANIFEST_NAME, central=(8, b"\x01\x00"), local=(6, b"\x01\x00"))
+    rejects(data, r"bundle member manifest.json is encrypted; .* write the archive unencrypted")
+
+
+def test_rejects_an_unknown_compression_method() -> None:
+    # Compression method: central record offset 10, local header offset 8; 99 is AES, which zipfile lacks.
+    data = _patch_entry(bundle_bytes(), WEIGHTS_NAME, central=(10, b"\x63\x00"), local=(8, b"\x63\x00"))
+    rejects(data, r"bundle member weights.safetensors uses zip compression method 99, which this node cannot read")
+
+
 def test_rejects_an_oversized_member(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(bundle_module, "MAX_MANIFEST_BYTES", 100)
     rejects(bundle_bytes(), r"manifest.json is \d+ bytes; the limit is 100")
@@ -275,7 +317,9 @@ def test_rejects_nan_in_the_manifest() -> None:
 @pytest.mark.parametrize(
     ("architecture", "message"),
     [
-        ({**ARCH.to_dict(), "dropout": 0.1}, r"architecture does not describe a RouteQNetwork: .*dropout"),
+        # QNetConfig.from_dict's message, which lists the keys the code knows, not a bare __init__ TypeError.
+        ({**ARCH.to_dict(), "dropout": 0.1},
+         r"architecture does not describe a RouteQNetwork: unknown Q-network config keys \['dropout'\]; known: \[.*'hidden_size'"),
         ({**ARCH.to_dict(), "hidden_size": 0}, r"architecture does not describe a RouteQNetwork: QNetConfig.hidden_size must be a positive integer"),
     ],
 )
@@ -388,6 +432,10 @@ def test_rejects_a_bad_attribute_vector() -> None:
 def test_rejects_reward_weights_not_summing_to_one() -> None:
     doc = manifest_doc(reward_weights={"satisfaction": 0.6, "time": 0.3, "flow": 0.3})
     rejects(bundle_bytes(doc=doc), r"bundle dpm-v1@2 reward weights do not sum to 1")
+    # The message is RewardWeights' own, which says what to do.
+    rejects(bundle_bytes(doc=doc), r"= 1.2\d*; divide each by 1.2")
+    zero = manifest_doc(reward_weights={"satisfaction": 0.0, "time": 0.0, "flow": 0.0})
+    rejects(bundle_bytes(doc=zero), r"bundle dpm-v1@2 reward weights are all 0; at least one reward weight must be positive")
 
 
 def test_every_bundle_error_is_a_user_facing_error() -> None:

@@ -121,3 +121,20 @@ def test_two_hop_transition() -> None:
     m = MapMatcher(net)
     got = m.transition_log_prob(np.array([net.edge_index["e0"]]), np.array([net.edge_index["e2"]]))
     assert got[0] == MapMatchingConfig().two_hop_log_prob
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("gps_sigma_m", 0.0, r"MapMatchingConfig.gps_sigma_m must be a finite number > 0 \(it divides the emission term\), got 0.0"),
+        ("transition_scale_m", -5.0, r"MapMatchingConfig.transition_scale_m must be a finite number > 0"),
+        ("spacing_m", 0.0, r"MapMatchingConfig.spacing_m must be a finite number > 0, got 0.0"),
+        ("search_radius_m", float("nan"), r"MapMatchingConfig.search_radius_m must be a finite number > 0, got nan"),
+        ("disconnected_log_prob", float("-inf"), r"MapMatchingConfig.disconnected_log_prob must be a finite number <= 0"),
+        ("successor_log_prob", 0.5, r"MapMatchingConfig.successor_log_prob must be a finite number <= 0 \(a log-probability\)"),
+        ("max_candidates", 0, r"MapMatchingConfig.max_candidates must be a positive integer, got 0"),
+    ],
+)
+def test_config_values_that_would_divide_by_zero_or_decode_wrongly_are_refused(field: str, value: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        MapMatchingConfig(**{field: value})  # type: ignore[arg-type]

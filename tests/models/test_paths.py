@@ -24,7 +24,7 @@ from models.errors import (
     UnreachableError,
 )
 from models.network import JUNCTION_SIMPLE, ROAD_STRAIGHT, RoadNetwork, default_connections
-from models.paths import CandidateGenerator, CandidatePath, edge_costs, shared_length_fraction, signal_wait
+from models.paths import MAX_SIGNAL_WAIT_S, CandidateGenerator, CandidatePath, edge_costs, shared_length_fraction, signal_wait
 from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, SIGNAL_RED, Snapshot
 
 BIN = Path(sys.executable).parent
@@ -231,6 +231,39 @@ def test_snapshot_must_belong_to_the_network_and_hold_finite_times(hand) -> None
     broken = hand_snapshot(network)
     broken.travel_time[BD] = np.nan
     with pytest.raises(SnapshotFormatError, match="non-finite travel_time.*'BD'"):
+        generator.candidates(A, D, broken)
+
+
+def test_a_light_that_never_turns_green_is_dear_but_does_not_break_routing(hand) -> None:
+    network, generator = hand
+    # The bridge publishes +inf time_to_green for a link that never turns green or a light whose
+    # program it does not know; one such edge used to make every route request fail.
+    snapshot = hand_snapshot(network, ab_red_for=math.inf)
+    assert math.isinf(float(snapshot.time_to_green[AB]))
+    np.testing.assert_allclose(signal_wait(network, snapshot), [MAX_SIGNAL_WAIT_S, 0, 0, 0, 0, 0])
+    costs = edge_costs(network, snapshot)
+    assert np.isfinite(costs).all()
+    assert costs[AB] == pytest.approx(12 + MAX_SIGNAL_WAIT_S)
+    paths = generator.candidates(A, D, snapshot, k=4)
+    # A-B-D now costs an hour more: beyond max_stretch of the fastest, so it is no longer offered.
+    assert [edge_list(p) for p in paths] == [[AC, CD], [AB2, BD]]
+    assert times(paths[0]) == pytest.approx((46, 0, 40, 600))
+    assert times(paths[1]) == pytest.approx((56, 0, 50, 600))
+    # A route that does cross the light still gets a finite Ta (e.g. a vehicle already on AB).
+    through = generator.path_from_edges([AB, BD], snapshot)
+    assert times(through) == pytest.approx((12 + MAX_SIGNAL_WAIT_S + 11, MAX_SIGNAL_WAIT_S, 20, 400))
+    # +inf on a green light (or an unsignalised edge) costs nothing, like any time_to_green there.
+    green = hand_snapshot(network)
+    green.time_to_green[BD] = np.inf
+    np.testing.assert_allclose(edge_costs(network, green), TRAVEL_TIME)
+
+
+@pytest.mark.parametrize("bad", [np.nan, -1.0])
+def test_time_to_green_that_is_nan_or_negative_is_rejected(hand, bad: float) -> None:
+    network, generator = hand
+    broken = hand_snapshot(network, ab_red_for=30.0)
+    broken.time_to_green[CD] = bad
+    with pytest.raises(SnapshotFormatError, match=r"1 negative or NaN time_to_green values \(first on edge 'CD'"):
         generator.candidates(A, D, broken)
 
 

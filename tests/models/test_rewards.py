@@ -123,6 +123,13 @@ def test_reward_weights() -> None:
             RewardWeights(0.0, bad, 0.3)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="at least one"):
         RewardWeights(0, 0, 0)
+    # r must stay in [0, 1] (candidate_features rejects more): weights that do not sum to 1 are refused.
+    with pytest.raises(ValueError, match=r"reward weights do not sum to 1: satisfaction 0.6 \+ time 0.3 \+ flow 0.3 = 1.2\d*; divide each by"):
+        RewardWeights(0.6, 0.3, 0.3)
+    with pytest.raises(ValueError, match="do not sum to 1"):
+        RewardWeights.from_dict({"satisfaction": 0.0, "time": 0.5, "flow": 0.3})
+    assert RewardWeights(1, 0, 0).satisfaction == 1.0
+    assert RewardWeights(0.1, 0.2, 0.7) == RewardWeights(0.1, 0.2, 0.7)  # 0.1 + 0.2 + 0.7 is 1 only to rounding
     with pytest.raises(ValueError, match="exactly the keys"):
         RewardWeights.from_dict({"time": 1.0})
 

@@ -113,7 +113,16 @@ def corrupt_variants() -> dict[str, tuple[bytes, str]]:
     no_seq = {k: v for k, v in header.items() if k != "seq"}
     variants["header lacks seq"] = (join(no_seq, body), "corrupt snapshot header")
     bad_dtype = dict(header, arrays=[[header["arrays"][0][0], "not-a-dtype"]] + header["arrays"][1:])
-    variants["bad dtype"] = (join(bad_dtype, body), "corrupt snapshot header")
+    variants["bad dtype"] = (join(bad_dtype, body), r"array 'occupancy' has dtype 'not-a-dtype', but the wire format needs '<f4'")
+    # Same byte count, so it used to be read as float32 bits reinterpreted and cast to int32.
+    as_float = dict(header, arrays=[a if a[0] != "vehicle_count" else ["vehicle_count", "<f4"] for a in header["arrays"]])
+    variants["float vehicle count"] = (join(as_float, body), r"array 'vehicle_count' has dtype '<f4', but the wire format needs '<i4'")
+    # Twice the bytes: "<f8" occupancy with a body sized to match, which used to be accepted and narrowed.
+    n = header["num_edges"]
+    wide = dict(header, arrays=[a if a[0] != "occupancy" else ["occupancy", "<f8"] for a in header["arrays"]])
+    variants["double occupancy"] = (join(wide, np.zeros(n).tobytes() + body[4 * n :]), r"'occupancy' has dtype '<f8'.*needs '<f4'")
+    not_a_string = dict(header, arrays=[a if a[0] != "signal_state" else ["signal_state", 1] for a in header["arrays"]])
+    variants["dtype not a string"] = (join(not_a_string, body), r"'signal_state' has dtype 1, but the wire format needs '<i1'")
     return variants
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from models.trajectory import (
     REQUIRED_FIELDS,
     TrajectoryRecords,
     detect_format,
+    iter_trajectory_chunks,
     read_trajectories,
     records_from_rows,
     to_float_column,
@@ -237,12 +239,74 @@ def test_write_then_read_round_trips_csv_jsonl_and_gzip(tmp_path: Path, net: Roa
     assert not list(tmp_path.glob("*.tmp"))
 
 
+def test_written_files_are_readable_by_others_and_a_failed_write_leaves_nothing(tmp_path: Path, net: RoadNetwork) -> None:
+    records = TrajectoryRecords.from_columns(**{f: np.zeros(3) for f in REQUIRED_FIELDS}, edge=np.zeros(3))
+    path = write_trajectories(tmp_path / "driver.csv", records, net)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644  # not the 0600 of the temp file it was renamed from
+    before = path.read_bytes()
+    bad = TrajectoryRecords.from_columns(**{f: np.zeros(3) for f in REQUIRED_FIELDS}, edge=np.array([0, 0, 7]))
+    with pytest.raises(IndexError):  # edge 7 does not exist: fails half-way through writing the rows
+        write_trajectories(path, bad, net)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["driver.csv"]
+
+
 def test_detect_format_by_content(tmp_path: Path) -> None:
     path = tmp_path / "history.txt"
     path.write_text('\n{"timestamp": 0}\n')
     assert detect_format(path) == "jsonl"
     path.write_text(HEADER + "\n")
     assert detect_format(path) == "csv"
+
+
+# ---- files that cannot be read: always a TrajectoryError, never a bare library exception ----------
+
+
+def _corrupt_gzip(text: str) -> bytes:
+    raw = bytearray(gzip.compress(text.encode("utf-8")))
+    raw[10:26] = b"\xff" * 16  # right after the 10-byte gzip header: an invalid deflate block type
+    return bytes(raw)
+
+
+def test_an_unclosed_quote_that_swallows_the_file_is_a_trajectory_error(tmp_path: Path, net: RoadNetwork) -> None:
+    # The quote opens a field that never closes, so every later line joins it until the csv
+    # module's 131072-character field limit raises _csv.Error.
+    lines = [HEADER, row(0.0), row(0.1, edge='"e1')] + [row(0.2 + t / 10) for t in range(5000)]
+    with pytest.raises(TrajectoryError, match=r"quote.csv: CSV line \d+: field larger than field limit .*double quote"):
+        read_trajectories(write(tmp_path, "quote.csv", lines), net)
+
+
+@pytest.mark.parametrize("name", ["damaged.csv.gz", "damaged.gz"])  # by extension, and sniffed by detect_format
+def test_a_damaged_gzip_body_is_a_trajectory_error(tmp_path: Path, net: RoadNetwork, name: str) -> None:
+    path = tmp_path / name
+    path.write_bytes(_corrupt_gzip("\n".join([HEADER, row(0.0), row(0.1)]) + "\n"))
+    with pytest.raises(TrajectoryError, match=rf"cannot read .*{name}: the gzip data is damaged or truncated \(error: .*\); compress"):
+        read_trajectories(path, net)
+
+
+def test_a_file_named_gz_that_is_not_gzip_is_a_trajectory_error(tmp_path: Path, net: RoadNetwork) -> None:
+    path = write(tmp_path, "history.gz", [HEADER, row(0.0)])  # detect_format has to open it to sniff
+    with pytest.raises(TrajectoryError, match=r"history.gz: it is named .gz but is not gzip data"):
+        detect_format(path)
+    with pytest.raises(TrajectoryError, match=r"history.gz: it is named .gz but is not gzip data"):
+        read_trajectories(path, net)
+
+
+def test_a_file_that_is_not_utf8_is_a_trajectory_error_even_while_sniffing(tmp_path: Path, net: RoadNetwork) -> None:
+    path = tmp_path / "history.txt"
+    path.write_bytes(HEADER.encode() + b"\n0,0,0,0,0,1.8,10,\xe9\xff\n")
+    with pytest.raises(TrajectoryError, match=r"history.txt is not UTF-8 text .*export it as UTF-8"):
+        read_trajectories(path, net)
+    with pytest.raises(TrajectoryError, match="is not UTF-8 text"):
+        list(iter_trajectory_chunks(path, net))
+
+
+def test_json_nested_too_deeply_is_a_bad_row_not_a_crash(tmp_path: Path, net: RoadNetwork) -> None:
+    good = json.dumps({f: 0.0 for f in REQUIRED_FIELDS} | {"edge": "e1"})
+    path = write(tmp_path, "deep.jsonl", [good, "[" * 100_000 + "]" * 100_000])
+    records, report = read_trajectories(path, net)
+    assert len(records) == 1
+    assert report.bad_rows == [(2, "not valid JSON: nested too deeply (a record is one flat object)")]
 
 
 def test_records_from_rows_uses_the_same_rules(net: RoadNetwork) -> None:

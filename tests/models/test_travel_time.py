@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from models.errors import SnapshotFormatError
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
 from tests.models.test_paths import AB, AC, BD, hand_network
@@ -132,3 +133,35 @@ def test_bad_arguments_say_what_is_wrong() -> None:
     )  # fmt: skip
     with pytest.raises(ValueError, match="snapshot has 3 edges but the smoother's network has 6"):
         TravelTimeSmoother(network).update(other)
+
+
+@pytest.mark.parametrize(
+    ("speed_ab", "vehicles_ab", "message"),
+    [
+        (math.nan, 1.0, r"1 NaN or infinite mean_speed values \(first on edge 'AB': nan\)"),
+        # No vehicles at an infinite speed: 0 * inf is NaN in the weighted sum.
+        (math.inf, 0.0, r"1 NaN or infinite mean_speed values \(first on edge 'AB': inf\)"),
+    ],
+)
+def test_a_broken_speed_is_refused_and_leaves_the_average_as_it_was(speed_ab: float, vehicles_ab: float, message: str) -> None:
+    network = hand_network()
+    smoother = TravelTimeSmoother(network, time_constant_s=TAU)
+    smoother.update(at(network, 0.0, speed_ab=20.0))
+    before = smoother.averaged_speed.copy()
+    with pytest.raises(SnapshotFormatError, match=message):
+        smoother.update(at(network, 45.0, speed_ab=speed_ab, vehicles_ab=vehicles_ab))
+    np.testing.assert_array_equal(smoother.averaged_speed, before)
+    # The next good snapshot smooths exactly as if the broken one had never come (as in
+    # test_a_red_phase_is_averaged_with_the_green_one_by_simulated_time).
+    smoothed = smoother.update(at(network, 45.0, speed_ab=0.0))
+    assert np.isfinite(smoothed.travel_time).all()
+    assert smoothed.travel_time[AB] == pytest.approx(15.5690, abs=1e-4)
+
+
+def test_a_broken_sim_time_is_refused_before_it_freezes_the_average() -> None:
+    network = hand_network()
+    smoother = TravelTimeSmoother(network, time_constant_s=TAU)
+    smoother.update(at(network, 0.0, speed_ab=20.0))
+    with pytest.raises(SnapshotFormatError, match=r"sim_time nan; the bridge must publish finite simulated seconds"):
+        smoother.update(at(network, math.nan, speed_ab=0.0))
+    assert smoother.update(at(network, 45.0, speed_ab=0.0)).travel_time[AB] == pytest.approx(15.5690, abs=1e-4)
