@@ -158,7 +158,11 @@ class MapMatcher:
         self.slack = float(length.max()) / 2.0 if len(length) else 0.0
         self.tree = cKDTree(np.column_stack(((self.ax + self.bx) / 2, (self.ay + self.by) / 2)))
         num_edges = network.num_edges
-        succ_from, succ_to = _successor_pairs(network.edge_from, network.edge_to)
+        # The turns the network allows, not every edge leaving the junction: a vehicle in the trace
+        # drove SUMO's connections, so a forbidden turn (or a U-turn the net leaves out) is no
+        # explanation of two consecutive fixes.
+        succ_from = np.repeat(np.arange(num_edges, dtype=np.int64), np.diff(network.conn_indptr))
+        succ_to = network.conn_to.astype(np.int64)
         self.successor_keys = np.unique(succ_from.astype(np.int64) * num_edges + succ_to)
         self.two_hop_keys = _two_hop_keys(succ_from, succ_to, num_edges)
 
@@ -417,19 +421,6 @@ def _member(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
         return np.zeros(keys.shape, dtype=bool)
     pos = np.clip(np.searchsorted(sorted_keys, keys), 0, len(sorted_keys) - 1)
     return sorted_keys[pos] == keys
-
-
-def _successor_pairs(edge_from: np.ndarray, edge_to: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """All (a, b) with b leaving the junction where a ends."""
-    order = np.argsort(edge_from, kind="stable")
-    sorted_from = edge_from[order]
-    lo = np.searchsorted(sorted_from, edge_to, side="left")
-    hi = np.searchsorted(sorted_from, edge_to, side="right")
-    counts = hi - lo
-    a = np.repeat(np.arange(len(edge_to)), counts)
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    b = order[np.repeat(lo, counts) + offsets]
-    return a.astype(np.int64), b.astype(np.int64)
 
 
 def _two_hop_keys(succ_from: np.ndarray, succ_to: np.ndarray, num_edges: int) -> np.ndarray:

@@ -138,3 +138,16 @@ def test_two_hop_transition() -> None:
 def test_config_values_that_would_divide_by_zero_or_decode_wrongly_are_refused(field: str, value: object, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         MapMatchingConfig(**{field: value})  # type: ignore[arg-type]
+
+
+def test_a_turn_the_network_forbids_is_not_a_successor() -> None:
+    # A T junction at J1: from "in" one may go on to "straight" but not turn into "left".
+    junctions = {"J0": (0.0, 0.0), "J1": (200.0, 0.0), "J2": (400.0, 0.0), "J3": (200.0, 200.0)}
+    net = make_network(junctions, [("in", "J0", "J1"), ("left", "J1", "J3"), ("straight", "J1", "J2")])
+    index = {e: i for i, e in enumerate(net.edge_ids)}
+    net = net.with_connections([(index["in"], index["straight"])])
+    matcher = MapMatcher(net)
+    cfg = matcher.config
+    lp = matcher.transition_log_prob(np.array([index["in"], index["in"]]), np.array([index["straight"], index["left"]]))
+    assert lp[0] == cfg.successor_log_prob
+    assert lp[1] == cfg.disconnected_log_prob
