@@ -51,8 +51,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -60,6 +58,7 @@ from pathlib import Path
 import libsumo
 import numpy as np
 
+from models.atomic_write import write_atomic
 from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector
@@ -467,16 +466,7 @@ def simulate_drivers(
 
 
 def _write_json_atomic(path: Path, data: object) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide the truth from other users of the folder
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            json.dump(data, fh, indent=1)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
 
 
 def write_history(out_dir: str | Path, history: SyntheticHistory, network: RoadNetwork) -> tuple[Path, Path]:

@@ -11,7 +11,9 @@ its arrival (``TripTimes.duration_s``). SUMO inserts a routed vehicle only once 
 room, and the wait before that is tripinfo's ``departDelay``, reported beside it: a vehicle that
 asks the service for a route is already on the road, so that wait belongs to the simulation's
 insertion rather than to the route. The realized-time goals also quote the time from the request
-to the arrival, delay included.
+to the arrival, delay included. A vehicle still driving at the drain limit has no realized time, and
+those are the slow ones, so the realized-time goals compare two policies over the requests whose
+vehicles arrived under both (``paired_realized``); each policy's own realized mean is descriptive.
 
 Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
 how much slower than the best free-flow route each policy's route is expected to be. The route's
@@ -29,6 +31,7 @@ the satisfaction gain in the same way as the fastest path bounds the time goal.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -40,20 +43,34 @@ import numpy as np
 import scipy.stats
 import torch
 
+from models.atomic_write import write_atomic
 from models.bundle import LoadedBundle
-from models.errors import UnreachableError
+from models.errors import EdgerouteError, UnreachableError
 from models.features import FeatureBuilder, candidate_features, candidate_masks
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector, edge_attribute_codes
 from models.qnet import QNetConfig, RouteQNetwork
-from models.rewards import RewardWeights, candidate_rewards, edge_satisfaction, route_reward, route_reward_from_snapshot, time_reward
+from models.rewards import (
+    RewardWeights,
+    candidate_rewards,
+    route_reward,
+    route_reward_from_snapshot,
+    satisfaction_reward,
+    satisfied_edge_share,
+    time_reward,
+)
 from models.snapshot import SIGNAL_RED, Snapshot
+from simulator_bridge.figures import save_figure
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
 
 EVAL_SEED_BASE = 5_000  # disjoint from training (episode seeds) and training-time evaluation seeds
 DRAIN_LIMIT_S = 1_800.0
+
+
+class EvaluationError(EdgerouteError, ValueError):
+    """The evaluation was asked for something it cannot measure (duplicate bundle ids, no seeds, ...)."""
 
 
 @dataclass
@@ -62,8 +79,6 @@ class Policy:
 
     name: str
     choose: Callable[[RouteEnv, RouteRequest], CandidatePath]
-    preference: PreferenceVector | None = None
-    bundle: str | None = None
 
 
 def shortest_distance_policy() -> Policy:
@@ -93,7 +108,7 @@ def greedy_reward_policy(
             totals = np.where([path.actual_time <= limit for path in req.candidates], totals, -np.inf)
         return req.candidates[int(np.argmax(totals))]
 
-    return Policy(name, choose, preference=preference)
+    return Policy(name, choose)
 
 
 SATISFACTION_ONLY = RewardWeights(satisfaction=1.0, time=0.0, flow=0.0)
@@ -152,7 +167,7 @@ def model_policy(bundle: LoadedBundle) -> Policy:
             q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=candidate_x)
         return req.candidates[int(torch.argmax(q))]
 
-    return Policy(bundle.manifest.id, choose, preference=_bundle_preference(bundle), bundle=bundle.manifest.ref)
+    return Policy(bundle.manifest.id, choose)
 
 
 @dataclass
@@ -211,9 +226,8 @@ def run_policy_episode(
             index=len(records),
         )
         for name, pref in preferences.items():
-            s_e = edge_satisfaction(pref, codes)
-            record.satisfaction[name] = float(s_e.mean())
-            record.satisfied_share[name] = float((s_e > 0.5).mean())
+            record.satisfaction[name] = satisfaction_reward(pref, codes)
+            record.satisfied_share[name] = satisfied_edge_share(pref, codes)
             record.reward_preference[name] = route_reward(
                 RewardWeights.PREFERENCE,
                 ideal_time=req.ideal_time,
@@ -240,8 +254,9 @@ def paired_difference(mine: list[float], theirs: list[float], episodes: list[obj
     """Mean of ``mine - theirs`` over paired requests, with a 95 % interval.
 
     Requests of one episode share its traffic, so they are not independent draws: the episode is
-    the unit, and the interval is Student's t over the episodes' mean differences (none with
-    fewer than two episodes).
+    the unit, and both the mean and the interval are over the episodes' mean differences (Student's
+    t; no interval with fewer than two episodes). The point estimate is the interval's centre, so an
+    episode with more requests does not pull the mean away from it.
     """
     if not len(mine) == len(theirs) == len(episodes) or not mine:
         raise ValueError(f"need the same number (> 0) of paired rewards and episode labels, got {len(mine)}, {len(theirs)}, {len(episodes)}")
@@ -249,19 +264,77 @@ def paired_difference(mine: list[float], theirs: list[float], episodes: list[obj
     for a, b, episode in zip(mine, theirs, episodes):
         by_episode.setdefault(episode, []).append(a - b)
     means = np.array([np.mean(d) for d in by_episode.values()])
-    mean = float(np.mean(np.concatenate([np.asarray(d) for d in by_episode.values()])))
+    centre = float(np.mean(means))
     ci95: list[float] | None = None
     if len(means) >= 2:
         half = float(scipy.stats.t.ppf(0.975, len(means) - 1) * np.std(means, ddof=1) / math.sqrt(len(means)))
-        centre = float(np.mean(means))
         ci95 = [centre - half, centre + half]
-    return {"mean_difference": mean, "ci95": ci95, "episodes": len(means), "requests": len(mine)}
+    return {"mean_difference": centre, "ci95": ci95, "episodes": len(means), "requests": len(mine)}
 
 
-def _versus_greedy(records: list[RequestRecord], preferences: dict[str, PreferenceVector]) -> dict[str, dict[str, object]]:
+def _arrived(record: RequestRecord) -> bool:
+    return record.realized_time is not None and record.depart_delay is not None
+
+
+def paired_realized(mine: list[RequestRecord], theirs: list[RequestRecord]) -> dict[str, object]:
+    """Realized times of two policies over the requests whose vehicles arrived under both.
+
+    Each policy's own mean covers only the vehicles that arrived before the drain limit, so a policy
+    that strands more slow vehicles there looks faster than it drove. Paired on (period, seed,
+    request index), the same requests enter both means. ``realized_ratio`` is mine / theirs − 1 of
+    the paired means; ``difference`` is ``paired_difference`` of the realized seconds (None without
+    pairs). The arrived shares are over each policy's own requests: they say what the pairing left out.
+    """
+    by_key = {(r.period, r.seed, r.index): r for r in theirs}
+    pairs: list[tuple[RequestRecord, RequestRecord]] = []
+    for a in mine:
+        b = by_key.get((a.period, a.seed, a.index))
+        if b is None:
+            continue
+        if (a.source, a.destination) != (b.source, b.destination):
+            raise EvaluationError(
+                f"request {a.index} of {a.period} seed {a.seed} went {a.source}->{a.destination} under {a.policy} but "
+                f"{b.source}->{b.destination} under {b.policy}: the episodes did not replay the same requests"
+            )
+        if _arrived(a) and _arrived(b):
+            pairs.append((a, b))
+
+    def share(records: list[RequestRecord]) -> float:
+        return sum(map(_arrived, records)) / len(records) if records else float("nan")
+
+    def mean(values: list[float]) -> float:
+        return float(np.mean(values)) if values else float("nan")
+
+    realized = mean([a.realized_time for a, _ in pairs])  # type: ignore[misc]
+    baseline = mean([b.realized_time for _, b in pairs])  # type: ignore[misc]
+    from_request = mean([a.realized_time + a.depart_delay for a, _ in pairs])  # type: ignore[operator]
+    baseline_from_request = mean([b.realized_time + b.depart_delay for _, b in pairs])  # type: ignore[operator]
+    difference = (
+        paired_difference([a.realized_time for a, _ in pairs], [b.realized_time for _, b in pairs], [(a.period, a.seed) for a, _ in pairs])  # type: ignore[misc]
+        if pairs else None
+    )
+    return {
+        "pairs": len(pairs),
+        "realized_mean_s": realized,
+        "baseline_realized_mean_s": baseline,
+        "realized_ratio": realized / baseline - 1.0 if pairs else float("nan"),
+        "request_to_arrival_mean_s": from_request,
+        "baseline_request_to_arrival_mean_s": baseline_from_request,
+        "request_to_arrival_ratio": from_request / baseline_from_request - 1.0 if pairs else float("nan"),
+        "arrived_share": share(mine),
+        "baseline_arrived_share": share(theirs),
+        "difference": difference,
+    }
+
+
+def _versus_greedy(
+    records: list[RequestRecord], preferences: dict[str, PreferenceVector], generic: str | None
+) -> dict[str, dict[str, object]]:
     """Each learned policy against greedy best-of-K under its own weights, request by request."""
     by_key = {(r.policy, r.seed, r.index): r for r in records}
-    pairs: dict[str, tuple[str, Callable[[RequestRecord], float]]] = {"generic": ("greedy-best-of-k", lambda r: r.reward_generic)}
+    pairs: dict[str, tuple[str, Callable[[RequestRecord], float]]] = {}
+    if generic is not None:
+        pairs[generic] = ("greedy-best-of-k", lambda r: r.reward_generic)
     for name in preferences:
         pairs[name] = (f"greedy-best-of-k[{name}]", lambda r, name=name: r.reward_preference[name])
     out: dict[str, dict[str, object]] = {}
@@ -275,14 +348,27 @@ def _versus_greedy(records: list[RequestRecord], preferences: dict[str, Preferen
     return out
 
 
-def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVector]) -> dict[str, dict[str, object]]:
-    """Per policy: the paper's metrics, plus realized travel times."""
+SHORTEST = "shortest-distance"
+
+
+def summarise(
+    records: list[RequestRecord], preferences: dict[str, PreferenceVector], *, generic: str | None = "generic"
+) -> dict[str, dict[str, object]]:
+    """Per policy: the paper's metrics, plus realized travel times.
+
+    ``generic`` names the generic model's policy (its bundle id), the baseline of the "vs generic"
+    figures. The realized means of a policy cover its own arrived vehicles and are descriptive;
+    ``realized_vs_generic`` and ``realized_vs_shortest`` compare realized times on the requests that
+    arrived under both policies (``paired_realized``), and the goals read those.
+    """
     out: dict[str, dict[str, object]] = {}
-    for name in dict.fromkeys(r.policy for r in records):
-        rs = [r for r in records if r.policy == name]
+    by_policy: dict[str, list[RequestRecord]] = {}
+    for r in records:
+        by_policy.setdefault(r.policy, []).append(r)
+    for name, rs in by_policy.items():
         diff = [abs(r.actual_time - r.ideal_time) for r in rs]
         delay = [abs(r.actual_time - r.route_ideal_time) for r in rs]
-        arrived = [r for r in rs if r.realized_time is not None and r.depart_delay is not None]
+        arrived = [r for r in rs if _arrived(r)]
         realized = [r.realized_time for r in arrived]
         delays = [r.depart_delay for r in arrived]
         planned = [r.actual_time for r in arrived]
@@ -311,18 +397,25 @@ def summarise(records: list[RequestRecord], preferences: dict[str, PreferenceVec
             "satisfied_edge_share": {p: float(np.mean([r.satisfied_share[p] for r in rs])) for p in preferences},
             "mean_reward_preference_weights": {p: float(np.mean([r.reward_preference[p] for r in rs])) for p in preferences},
         }
-    base = out.get("shortest-distance")
+    # Every policy answers every request, so these ratios of means over all requests compare like with like.
+    base = out.get(SHORTEST)
     if base:
         for stats in out.values():
             stats["time_diff_improvement_vs_shortest"] = 1.0 - stats["time_diff_mean_s"] / base["time_diff_mean_s"]  # type: ignore[operator]
             stats["route_time_diff_improvement_vs_shortest"] = 1.0 - stats["route_time_diff_mean_s"] / base["route_time_diff_mean_s"]  # type: ignore[operator]
-    generic = out.get("generic")
-    if generic:
+    generic_stats = out.get(generic) if generic is not None else None
+    if generic_stats:
         for stats in out.values():
             stats["satisfaction_improvement_vs_generic"] = {
-                p: stats["satisfaction"][p] / generic["satisfaction"][p] - 1.0 for p in preferences  # type: ignore[index]
+                p: stats["satisfaction"][p] / generic_stats["satisfaction"][p] - 1.0 for p in preferences  # type: ignore[index]
             }
-    for name, comparison in _versus_greedy(records, preferences).items():
+    # Realized times exist only for the arrived vehicles, which differ between policies: pair them.
+    for name, rs in by_policy.items():
+        if base and name != SHORTEST:
+            out[name]["realized_vs_shortest"] = {"baseline": SHORTEST} | paired_realized(rs, by_policy[SHORTEST])
+        if generic_stats and name != generic:
+            out[name]["realized_vs_generic"] = {"baseline": generic} | paired_realized(rs, by_policy[generic])  # type: ignore[index]
+    for name, comparison in _versus_greedy(records, preferences, generic).items():
         out[name]["vs_greedy"] = comparison
     return out
 
@@ -337,8 +430,23 @@ def evaluate(
     env_config: EnvConfig = EnvConfig(),
     progress: bool = True,
 ) -> dict[str, object]:
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise EvaluationError(f"seeds must be an integer >= 1 (episodes per policy and period), got {seeds!r}")
+    periods = tuple(periods)
+    if not periods:
+        raise EvaluationError("periods is empty: give at least one demand period to evaluate in (e.g. afternoon)")
+    if len(set(periods)) != len(periods):
+        raise EvaluationError(f"periods {list(periods)} name a period twice; each is evaluated once")
+    ids = [b.manifest.id for b in bundles]
+    shared = sorted({i for i in ids if ids.count(i) > 1})
+    if shared:
+        # Policies, records and goals are keyed by bundle id: two bundles under one id would be merged.
+        refs = [b.manifest.ref for b in bundles if b.manifest.id in shared]
+        raise EvaluationError(f"bundles {refs} share the id {', '.join(shared)}; give each bundle evaluated together its own id")
+    generics = [b for b in bundles if b.manifest.kind == "generic"]
+    if len(generics) > 1:
+        raise EvaluationError(f"give at most one generic bundle, got {[b.manifest.ref for b in generics]}")
+    generic = generics[0].manifest.id if generics else None
     torch.set_num_threads(1)
     preferences = {b.manifest.id: pref for b in bundles if (pref := _bundle_preference(b)) is not None}
     policies = [shortest_distance_policy(), fastest_policy(), greedy_reward_policy(RewardWeights.GENERIC)]
@@ -348,12 +456,19 @@ def evaluate(
     ]
     policies += [most_satisfying_policy(pref, name) for name, pref in preferences.items()]
     policies += [within_budget_policy(pref, name, REALIZED_WITHIN_OF_GENERIC) for name, pref in preferences.items()]
+    names = [p.name for p in policies]
+    clashing = sorted({n for n in names if names.count(n) > 1})
+    if clashing:
+        raise EvaluationError(f"bundle ids {clashing} are also the names of baseline policies; rename those bundles")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     report: dict[str, object] = {
         "scenario": scenario.root.name,
         "fingerprint": scenario.network.fingerprint,
         "seeds": seeds,
         "requests_per_episode": env_config.requests_per_episode,
         "bundles": [b.manifest.ref for b in bundles],
+        "generic_policy": generic,
         "periods": {},
     }
     all_records: list[RequestRecord] = []
@@ -368,49 +483,60 @@ def evaluate(
                     print(f"  {period} seed {seed}: done", flush=True)
         finally:
             env.close()
-        report["periods"][period] = summarise(records, preferences)  # type: ignore[index]
+        report["periods"][period] = summarise(records, preferences, generic=generic)  # type: ignore[index]
         all_records += records
     pair = route_map(scenario, all_records, out_dir / "route_map.png")
     if pair is not None:
         report["route_map"] = pair
-    generic_bundle = next((b for b in bundles if b.manifest.kind == "generic"), None)
-    if generic_bundle is not None:
-        report["signal_route_map"] = signal_route_map(scenario, generic_bundle, out_dir / "signal_route_map.png", k=env_config.k)
+    if generics:
+        report["signal_route_map"] = signal_route_map(scenario, generics[0], out_dir / "signal_route_map.png", k=env_config.k)
     plot_time_diff_cdf(all_records, out_dir / "time_diff_cdf.png")
     report["goals"] = goal_checks(report)
     _write_json(out_dir / "report.json", report)
-    (out_dir / "report.md").write_text(render_markdown(report))
+    write_atomic(out_dir / "report.md", render_markdown(report))
     _write_records(out_dir / "requests.csv", all_records)
     return report
 
 
+def json_safe(value: object) -> object:
+    """``value`` with every non-finite float (a mean over no vehicles, a ratio to 0) as None, recursively.
+
+    ``json.dumps`` writes NaN and Infinity as bare words, which are not JSON, and it never hands
+    floats to ``default=``, so they have to be replaced before dumping.
+    """
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def _write_json(path: Path, doc: object) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, default=lambda v: None if isinstance(v, float) and math.isnan(v) else v))
-    tmp.replace(path)
+    write_atomic(path, json.dumps(json_safe(doc), indent=2, allow_nan=False))
 
 
 def _write_records(path: Path, records: list[RequestRecord]) -> None:
     import csv
 
     prefs = sorted({p for r in records for p in r.satisfaction})
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as fh:
-        w = csv.writer(fh)
+    buffer = io.StringIO(newline="")
+    w = csv.writer(buffer)
+    w.writerow(
+        ["policy", "period", "seed", "index", "vehicle_id", "source", "destination", "ideal_time", "actual_time", "length_m",
+         "route_ideal_time", "reward_generic", "decision_ms", "realized_time", "depart_delay"] + [f"satisfaction[{p}]" for p in prefs]
+        + [f"reward[{p}]" for p in prefs]
+    )  # fmt: skip
+    for r in records:
         w.writerow(
-            ["policy", "period", "seed", "vehicle_id", "source", "destination", "ideal_time", "actual_time", "length_m",
-             "route_ideal_time", "reward_generic", "decision_ms", "realized_time", "depart_delay"] + [f"satisfaction[{p}]" for p in prefs]
-            + [f"reward[{p}]" for p in prefs]
+            [r.policy, r.period, r.seed, r.index, r.vehicle_id, r.source, r.destination, f"{r.ideal_time:.2f}", f"{r.actual_time:.2f}",
+             f"{r.length_m:.1f}", f"{r.route_ideal_time:.2f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
+             "" if r.realized_time is None else f"{r.realized_time:.1f}",
+             "" if r.depart_delay is None else f"{r.depart_delay:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
+            + [f"{r.reward_preference[p]:.4f}" for p in prefs]
         )  # fmt: skip
-        for r in records:
-            w.writerow(
-                [r.policy, r.period, r.seed, r.vehicle_id, r.source, r.destination, f"{r.ideal_time:.2f}", f"{r.actual_time:.2f}",
-                 f"{r.length_m:.1f}", f"{r.route_ideal_time:.2f}", f"{r.reward_generic:.4f}", f"{r.decision_ms:.3f}",
-                 "" if r.realized_time is None else f"{r.realized_time:.1f}",
-                 "" if r.depart_delay is None else f"{r.depart_delay:.1f}"] + [f"{r.satisfaction[p]:.4f}" for p in prefs]
-                + [f"{r.reward_preference[p]:.4f}" for p in prefs]
-            )  # fmt: skip
-    tmp.replace(path)
+    write_atomic(path, buffer.getvalue())
 
 
 #: The paper's satisfaction gains of its preference models over the generic one (Section V-C).
@@ -421,14 +547,21 @@ REALIZED_WITHIN_OF_GENERIC = 0.10
 
 
 def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
-    """Each goal of the evaluation, per period: what was measured, the bound, and whether it holds."""
+    """Each goal of the evaluation, per period: what was measured, the bound, and whether it holds.
+
+    The generic model is the policy ``report["generic_policy"]`` names (its bundle id; "generic" for
+    reports written before the key). The realized-time goals read the paired comparisons of
+    ``summarise`` (the requests that arrived under both policies), never the policies' own means.
+    """
     checks: list[dict[str, object]] = []
+    generic_name = report.get("generic_policy", "generic")
 
     def check(period: str, goal: str, measured: float, bound: str, met: bool) -> None:
         checks.append({"period": period, "goal": goal, "measured": round(float(measured), 4), "bound": bound, "met": bool(met)})
 
     for period, stats in report["periods"].items():  # type: ignore[union-attr]
-        shortest, generic = stats.get("shortest-distance"), stats.get("generic")
+        shortest = stats.get(SHORTEST)
+        generic = stats.get(generic_name) if generic_name is not None else None
         if shortest and generic:
             gain = generic["time_diff_improvement_vs_shortest"]
             fastest = stats.get("fastest")
@@ -437,10 +570,12 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             gain = generic["route_time_diff_improvement_vs_shortest"]
             check(period, "generic: mean |Ta-Ti(route)| (the route's own delay) better than shortest distance", gain,
                   f">= {TIME_DIFF_GAIN_GOAL:.0%}", gain >= TIME_DIFF_GAIN_GOAL)
-            check(period, "generic: realized travel time (s) below shortest distance's", generic["realized_time_mean_s"],
-                  f"< {shortest['realized_time_mean_s']:.1f} (from the request, with the departure delay: "
-                  f"{generic['request_to_arrival_mean_s']:.1f} against {shortest['request_to_arrival_mean_s']:.1f})",
-                  generic["realized_time_mean_s"] < shortest["realized_time_mean_s"])
+            vs = generic.get("realized_vs_shortest")
+            if vs:
+                check(period, "generic: realized travel time (s) below shortest distance's", vs["realized_mean_s"],
+                      f"< {vs['baseline_realized_mean_s']:.1f} ({_paired_realized_note(vs)}; from the request, with the departure delay: "
+                      f"{vs['request_to_arrival_mean_s']:.1f} against {vs['baseline_request_to_arrival_mean_s']:.1f})",
+                      vs["pairs"] > 0 and vs["realized_mean_s"] < vs["baseline_realized_mean_s"])
         for name, margin in PAPER_SATISFACTION_GAIN.items():
             model = stats.get(name)
             if not (model and generic):
@@ -449,18 +584,21 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
             ceiling = stats.get(f"most-satisfying[{name}]")
             reachable = f"; most satisfying of the K candidates, the bound: {ceiling['satisfaction_improvement_vs_generic'][name]:.0%}" if ceiling else ""
             check(period, f"{name}: satisfaction gain over generic", gain, f">= {margin:.0%} (paper{reachable})", gain >= margin)
-            ratio = model["realized_time_mean_s"] / generic["realized_time_mean_s"] - 1.0
-            from_request = model["request_to_arrival_mean_s"] / generic["request_to_arrival_mean_s"] - 1.0
+            vs = model.get("realized_vs_generic")
+            if not vs:
+                continue
             budgeted = stats.get(within_budget_name(name, REALIZED_WITHIN_OF_GENERIC))
+            budget_vs = budgeted.get("realized_vs_generic") if budgeted else None
             trade = (
                 f"; most satisfying candidate within +{REALIZED_WITHIN_OF_GENERIC:.0%} of the fastest Ta: "
                 f"{budgeted['satisfaction_improvement_vs_generic'][name]:+.0%} satisfaction, "
-                f"{budgeted['realized_time_mean_s'] / generic['realized_time_mean_s'] - 1.0:+.0%} realized"
-                if budgeted else ""
+                f"{budget_vs['realized_ratio']:+.0%} realized (paired on {budget_vs['pairs']})"
+                if budgeted and budget_vs else ""
             )
-            check(period, f"{name}: realized travel time against generic", ratio,
-                  f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%} (from the request, with the departure delay: {from_request:+.0%}{trade})",
-                  ratio <= REALIZED_WITHIN_OF_GENERIC)
+            check(period, f"{name}: realized travel time against generic", vs["realized_ratio"],
+                  f"<= +{REALIZED_WITHIN_OF_GENERIC:.0%} ({_paired_realized_note(vs)}; from the request, with the departure delay: "
+                  f"{vs['request_to_arrival_ratio']:+.0%}{trade})",
+                  vs["pairs"] > 0 and vs["realized_ratio"] <= REALIZED_WITHIN_OF_GENERIC)
         greedy = stats.get("greedy-best-of-k")
         if generic and greedy:
             check(period, "generic: mean reward (generic weights) at least greedy best-of-K's", generic["mean_reward_generic_weights"],
@@ -473,6 +611,11 @@ def goal_checks(report: dict[str, object]) -> list[dict[str, object]]:
                 check(period, f"{name}: mean reward (its weights) at least greedy best-of-K's under them", mine,
                       f">= {greedy_reward:.3f}{_paired_note(model)}", mine >= greedy_reward)
     return checks
+
+
+def _paired_realized_note(vs: dict[str, object]) -> str:
+    """"paired on the 140 requests that arrived under both (arrived 95% against 97%)"."""
+    return f"paired on the {vs['pairs']} requests that arrived under both (arrived {vs['arrived_share']:.0%} against {vs['baseline_arrived_share']:.0%})"
 
 
 def _paired_note(stats: dict[str, object]) -> str:
@@ -499,23 +642,35 @@ def render_markdown(report: dict[str, object]) -> str:
         "Depart delay is tripinfo's departDelay, the wait for room on the first road before the insertion (mean over",
         "the arrived vehicles; the share that waited at all in brackets).",
         "",
+        "Every policy answers the same requests, so the \"vs shortest (means)\" columns (1 − the policy's mean |Ta − Ti|,",
+        "or mean |Ta − Ti(route)|, over shortest distance's) and the satisfaction \"vs generic (means)\" columns compare",
+        "means over all requests. Realized times exist only for the vehicles that arrived within the drain limit, and a policy that",
+        "strands more slow vehicles would have the lower mean: \"realized mean s\" (and realized / Ta, depart delay) are",
+        "each policy's own arrived vehicles, descriptive only, while \"realized vs generic (paired)\" compares the realized",
+        "mean with the generic model's over the requests that arrived under both (their number in brackets), as the",
+        "realized-time goals do.",
+        "",
     ]
+    generic_name = report.get("generic_policy", "generic")
     for period, stats in report["periods"].items():  # type: ignore[union-attr]
         prefs = sorted(next(iter(stats.values()))["satisfaction"])
         lines += [f"## {period}", ""]
-        head = ("| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest | "
-                "median \\|Ta−Ti(route)\\| s | vs shortest | realized mean s | realized / Ta | depart delay s | arrived | decision ms |")
-        lines += [head, "|" + "---|" * 12]
+        head = ("| policy | mean reward (generic ω) | median \\|Ta−Ti\\| s | p80 \\|Ta−Ti\\| s | vs shortest (means) | "
+                "median \\|Ta−Ti(route)\\| s | vs shortest (means) | realized mean s | realized vs generic (paired) | realized / Ta | "
+                "depart delay s | arrived | decision ms |")
+        lines += [head, "|" + "---|" * 13]
         for name, s in stats.items():
+            vs = s.get("realized_vs_generic")
+            paired = f"{vs['realized_ratio']:+.1%} ({vs['pairs']})" if vs else ("(baseline)" if name == generic_name else "")
             lines.append(
                 f"| {name} | {s['mean_reward_generic_weights']:.3f} | {s['time_diff_median_s']:.1f} | {s['time_diff_p80_s']:.1f} | "
                 f"{s.get('time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['route_time_diff_median_s']:.1f} | "
-                f"{s.get('route_time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | "
+                f"{s.get('route_time_diff_improvement_vs_shortest', float('nan')):+.1%} | {s['realized_time_mean_s']:.1f} | {paired} | "
                 f"{s.get('realized_over_eta', float('nan')):.2f} | {s['depart_delay_mean_s']:.1f} ({s['delayed_departure_share']:.0%}) | "
                 f"{s['arrived_share']:.0%} | {s['decision_ms_median']:.2f} |"
             )
         if prefs:
-            lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic [{p}] | reward [{p}]" for p in prefs) + " |"]
+            lines += ["", "| policy | " + " | ".join(f"r_p[{p}] | S_e>0.5 [{p}] | vs generic (means) [{p}] | reward [{p}]" for p in prefs) + " |"]
             lines += ["|---|" + "---|---|---|---|" * len(prefs)]
             for name, s in stats.items():
                 cells = []
@@ -527,7 +682,16 @@ def render_markdown(report: dict[str, object]) -> str:
         lines.append("")
     checks = report.get("goals") or goal_checks(report)
     if checks:
-        lines += ["## Goals", "", "| period | goal | measured | bound | met |", "|---|---|---|---|---|"]
+        lines += [
+            "## Goals",
+            "",
+            "The realized-time goals are paired: each compares the two policies' realized times over the requests",
+            "whose vehicles arrived under both (seed and request index), and the bound gives that number and each policy's",
+            "arrived share.",
+            "",
+            "| period | goal | measured | bound | met |",
+            "|---|---|---|---|---|",
+        ]
         for c in checks:  # type: ignore[union-attr]
             goal = str(c["goal"]).replace("|", "\\|")
             lines.append(f"| {c['period']} | {goal} | {c['measured']:.4f} | {c['bound']} | {'yes' if c['met'] else '**no**'} |")
@@ -585,7 +749,7 @@ def route_map(scenario: Scenario, records: list[RequestRecord], path: Path, name
     ax.legend(loc="lower left", fontsize=8)
     ax.set_title(f"Same request, two preference models ({first.period}); line width = lanes")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return {
         "period": first.period,
@@ -666,7 +830,7 @@ def signal_route_map(
         ax.set_axis_off()
     fig.suptitle(f"{bundle.manifest.ref}, one request on empty roads: the direct route's light (red circle) red for another 120 s, or 15 s")
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)
     return {
         "found": True,
@@ -697,5 +861,5 @@ def plot_time_diff_cdf(records: list[RequestRecord], path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path)
+    save_figure(fig, path)
     plt.close(fig)

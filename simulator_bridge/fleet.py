@@ -45,6 +45,7 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from models.errors import EdgerouteError
+from simulator_bridge.drivers import lateral_acceleration, time_headway
 from simulator_bridge.simulation import Simulation
 from simulator_bridge.state_bus import StateBus
 
@@ -53,6 +54,9 @@ from simulator_bridge.state_bus import StateBus
 DETOUR_MIN_DISTANCE_M = 40.0
 #: How far ahead a leader counts for the time headway (SUMO's own look-ahead default is 100 m).
 HEADWAY_LOOKAHEAD_M = 100.0
+#: The telemetry schema's bounds on lateral acceleration (m/s²) and time headway (s).
+LATERAL_LIMIT_MPS2 = 50.0
+HEADWAY_LIMIT_S = 1e4
 
 
 class FleetError(EdgerouteError):
@@ -99,11 +103,28 @@ class FleetVehicle:
     departed: bool = False
     arrived: bool = False
     last_angle: float | None = None
+    """SUMO heading (degrees) at ``last_angle_time``, sampled on internal junction lanes too."""
+    last_angle_time: float | None = None
     _pending: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
     def telemetry_sent(self) -> int:
         return len(self.acks) + len(self.errors)
+
+    def observe_heading(self, angle_deg: float, sim_time: float, speed_mps: float) -> float:
+        """Record the heading at ``sim_time``; the lateral acceleration since the last one (m/s²).
+
+        0 for the first heading (nothing to compare) and for a repeated time. The turn is divided
+        by the time since the heading it is compared with, so a heading from before a junction,
+        or from several steps ago, is not turned into one step's swerve.
+        """
+        before, then = self.last_angle, self.last_angle_time
+        self.last_angle, self.last_angle_time = angle_deg, sim_time
+        if before is None or then is None or not sim_time > then:
+            return 0.0
+        lateral = lateral_acceleration(speed_mps, before, angle_deg, sim_time - then)
+        # The service accepts |a_lat| <= 50 m/s²; beyond that a sample is a glitch, not driving.
+        return max(-LATERAL_LIMIT_MPS2, min(LATERAL_LIMIT_MPS2, lateral))
 
 
 class Fleet:
@@ -204,7 +225,7 @@ class Fleet:
                 self._close_stream(vehicle)
             elif vehicle.vehicle_id in running:
                 vehicle.departed = True
-                self._report(vehicle, seconds)
+                self._report(vehicle)
 
     def run(self, max_sim_s: float, *, on_step: Callable[["Fleet"], None] | None = None) -> bool:
         """Step until every vehicle arrived or ``max_sim_s`` simulated seconds passed; True when all arrived.
@@ -218,27 +239,25 @@ class Fleet:
                 on_step(self)
         return self.all_arrived
 
-    def _report(self, vehicle: FleetVehicle, dt: float) -> None:
+    def _report(self, vehicle: FleetVehicle) -> None:
         vid = vehicle.vehicle_id
         self._drain(vehicle)
         edge = libsumo.vehicle.getRoadID(vid)
+        speed = float(libsumo.vehicle.getSpeed(vid))
+        # The heading is followed through junctions as well, so the first sample after one compares
+        # with the last step inside it rather than with the edge before it.
+        lateral = vehicle.observe_heading(float(libsumo.vehicle.getAngle(vid)), self.simulation.sim_time, speed)
         if edge.startswith(":"):
             return  # inside a junction: no edge to report, and SUMO takes new routes only on edges
         self._apply_pending(vehicle, edge)
-        speed = float(libsumo.vehicle.getSpeed(vid))
-        angle = math.radians(float(libsumo.vehicle.getAngle(vid)))
-        yaw_rate = 0.0 if vehicle.last_angle is None else _wrap(angle - vehicle.last_angle) / dt
-        vehicle.last_angle = angle
         leader = libsumo.vehicle.getLeader(vid, HEADWAY_LOOKAHEAD_M)
-        headway = leader[1] / speed if leader and leader[0] and speed > 0.1 else None
         sample = {
             "edge": edge,
             "timestamp": self.simulation.sim_time,
             "speed": round(max(0.0, speed), 3),
             "longitudinal_acceleration": round(float(libsumo.vehicle.getAcceleration(vid)), 3),
-            # A vehicle on a curve accelerates sideways by speed times yaw rate.
-            "lateral_acceleration": round(max(-50.0, min(50.0, speed * yaw_rate)), 3),
-            "time_headway": None if headway is None else round(min(headway, 1e4), 3),
+            "lateral_acceleration": round(lateral, 3),
+            "time_headway": telemetry_headway(leader[1] if leader and leader[0] else -1.0, speed),
         }
         ack = self._exchange(vehicle, sample)
         if ack is not None and ack.get("plan_id") is not None:
@@ -379,9 +398,11 @@ class Fleet:
         self.close()
 
 
-def _wrap(radians: float) -> float:
-    """An angle difference folded into [-pi, pi) (a heading passing north jumps by 2 pi)."""
-    return (radians + math.pi) % (2 * math.pi) - math.pi
+def telemetry_headway(gap_m: float, speed_mps: float) -> float | None:
+    """``drivers.time_headway`` as the telemetry API takes it: None for "no leader or standing"
+    (its +inf, which JSON cannot carry), capped at the schema's bound, rounded to the ms."""
+    headway = time_headway(gap_m, speed_mps)
+    return None if math.isinf(headway) else round(min(headway, HEADWAY_LIMIT_S), 3)
 
 
 # ---- a service to drive against ---------------------------------------------------------------

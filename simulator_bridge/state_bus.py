@@ -211,8 +211,8 @@ class RedisStateSubscription(StateSubscription):
         # The pub/sub connection is not thread-safe: only the thread inside next() touches it,
         # and close() from another thread leaves the teardown to that reader.
         self._reading = threading.Lock()
+        self._pubsub = bus.client.pubsub()
         try:
-            self._pubsub = bus.client.pubsub()
             self._pubsub.subscribe(bus.channel)
             # Wait for the server's confirmation so that every publish after subscribe()
             # returns is guaranteed to reach this subscriber.
@@ -224,6 +224,9 @@ class RedisStateSubscription(StateSubscription):
                 if time.monotonic() >= deadline:
                     raise redis.TimeoutError(f"no confirmation of SUBSCRIBE {bus.channel}")
         except redis.RedisError as exc:
+            # The caller never gets this object to close(), so the connection SUBSCRIBE took is
+            # given back here; otherwise each failed subscribe would hold a socket open.
+            self._pubsub.close()
             raise unavailable(client_url(bus.client), exc) from exc
 
     def _pending_notification(self, timeout: float) -> int | None:

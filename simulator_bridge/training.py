@@ -2,12 +2,15 @@
 
 ``train`` runs episodes of ``RouteEnv``; every ``eval_every`` episodes it freezes the agent and
 runs ``eval_episodes`` greedy episodes on fixed seeds, and keeps the best evaluated weights as a
-bundle. Curves go to ``curves.csv`` and ``curves.png`` (the paper's Figs. 2 and 4).
+bundle. A run shorter than ``eval_every`` is evaluated the same way once, after its last episode, so
+a bundle's best evaluation reward is always an evaluation's. Curves go to ``curves.csv`` and
+``curves.png`` (the paper's Figs. 2 and 4).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import time
@@ -17,17 +20,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.atomic_write import write_atomic
 from models.bundle import BundleManifest, LoadedBundle, TrainingSummary, save_bundle, utc_now
 from models.dqn import DQNAgent, DQNConfig, ReplayBuffer
+from models.errors import EdgerouteError
 from models.features import EDGE_FEATURES, NODE_FEATURES, feature_spec
 from models.preferences import DPM_V1, DPM_V2, PreferenceVector
 from models.qnet import QNetConfig
 from models.rewards import RewardWeights
+from simulator_bridge.figures import save_figure
 from simulator_bridge.route_env import EnvConfig, RouteEnv
 from simulator_bridge.scenario import Scenario
 
 PREFERENCE_MODELS: dict[str, PreferenceVector] = {"dpm-v1": DPM_V1, "dpm-v2": DPM_V2}
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes use seeds no training episode uses
+
+
+class TrainConfigError(EdgerouteError, ValueError):
+    """A ``TrainConfig`` field out of range (the CLI prints it as one line)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,26 @@ class TrainConfig:
     """Architecture for a fresh model (fine-tuning keeps the parent's). Width 32 rather than 64
     makes a DQN update about 3x cheaper on 2 CPU cores, which buys episodes; the default network's
     ~50 junctions do not need more."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.bundle_id, str) or not self.bundle_id:
+            raise TrainConfigError(f"TrainConfig.bundle_id must be a non-empty string, got {self.bundle_id!r}")
+        if not isinstance(self.weights, RewardWeights):
+            raise TrainConfigError(f"TrainConfig.weights must be RewardWeights, got {type(self.weights).__name__}")
+        if self.weights.satisfaction > 0 and self.preference is None:
+            raise TrainConfigError("TrainConfig.preference is required when the satisfaction weight ω_p > 0 (r_p needs an attribute vector)")
+        for name in ("episodes", "eval_every", "eval_episodes", "version"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TrainConfigError(f"TrainConfig.{name} must be a positive integer, got {value!r}")
+        # Episode seeds are seed * 100_003 + episode and numpy refuses negative seeds.
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise TrainConfigError(f"TrainConfig.seed must be an integer >= 0, got {self.seed!r}")
+        budget = self.time_budget_s
+        if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, float)) or not math.isfinite(budget) or budget <= 0):
+            raise TrainConfigError(f"TrainConfig.time_budget_s must be None or a finite number of seconds > 0, got {budget!r}")
+        if not isinstance(self.period, str) or not self.period:
+            raise TrainConfigError(f"TrainConfig.period must be a non-empty period name (e.g. morning), got {self.period!r}")
 
 
 @dataclass
@@ -112,6 +142,11 @@ def run_episode(env: RouteEnv, agent: DQNAgent, *, seed: int, epsilon: float, rn
         action = agent.act(obs, epsilon, rng) if epsilon > 0 else agent.greedy_action(obs)
         obs, _, done, _, _ = env.step(action)
     return episode_means(env)
+
+
+def evaluation_reward(env: RouteEnv, agent: DQNAgent, episodes: int, rng: np.random.Generator) -> float:
+    """Mean reward of ``episodes`` greedy episodes on the fixed evaluation seeds."""
+    return float(np.mean([run_episode(env, agent, seed=EVAL_SEED_BASE + i, epsilon=0.0, rng=rng)["reward"] for i in range(episodes)]))
 
 
 def episode_means(env: RouteEnv) -> dict[str, float]:
@@ -175,12 +210,9 @@ def train(
             row["loss"] = float(np.mean(losses)) if losses else float("nan")
             row["eval_reward"] = float("nan")
             episodes_done = episode
-            if episode % config.eval_every == 0:
-                evals = [
-                    run_episode(env, agent, seed=EVAL_SEED_BASE + i, epsilon=0.0, rng=rng)["reward"]
-                    for i in range(config.eval_episodes)
-                ]
-                row["eval_reward"] = float(np.mean(evals))
+            # A run shorter than eval_every gets its one evaluation after its last episode.
+            if episode % config.eval_every == 0 or (best_state is None and episode == config.episodes):
+                row["eval_reward"] = evaluation_reward(env, agent, config.eval_episodes, rng)
                 if row["eval_reward"] > best_eval:
                     best_eval = row["eval_reward"]
                     best_state = {k: v.clone() for k, v in agent.q_network.state_dict().items()}
@@ -206,16 +238,17 @@ def train(
         env.close()
 
     wall = time.perf_counter() - started
-    if best_state is None:  # fewer episodes than eval_every: keep the final weights, evaluated once
-        best_state = agent.q_network.state_dict()
-        best_eval = float(np.mean([r["reward"] for r in curve_rows[-5:]]))
+    assert best_state is not None  # every run ends on an evaluation (above), and a budget stops only after one
     eps_per_min = episodes_done / (wall / 60.0)
     parent = init_from.manifest.ref if init_from is not None else None
     manifest = _bundle_manifest(config, agent, scenario, episodes_done, best_eval, eps_per_min, parent)
     save_bundle(bundle_path, manifest, best_state)
     write_curves(out_dir / f"{config.bundle_id}.curves.csv", curve_rows)
-    plot_curves(out_dir / f"{config.bundle_id}.curves.png", curve_rows, title=f"{config.bundle_id}: mean reward per episode")
-    (out_dir / f"{config.bundle_id}.train.json").write_text(
+    plot_curves(
+        out_dir / f"{config.bundle_id}.curves.png", curve_rows, title=f"{config.bundle_id}: mean reward per episode", eval_episodes=config.eval_episodes
+    )
+    write_atomic(
+        out_dir / f"{config.bundle_id}.train.json",
         json.dumps(
             {
                 "bundle": bundle_path.name,
@@ -230,23 +263,22 @@ def train(
                 "seed": config.seed,
             },
             indent=2,
-        )
+        ),
     )
     return TrainResult(bundle_path, best_eval, episodes_done, wall, eps_per_min)
 
 
 def write_curves(path: Path, rows: list[dict[str, float]]) -> None:
     columns = ["episode", "reward", "r_p", "r_t", "r_f", "epsilon", "loss", "eval_reward", "wall_s"]
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if isinstance(row.get(k), float) and math.isnan(row[k]) else row.get(k)) for k in columns})
-    tmp.replace(path)
+    buffer = io.StringIO(newline="")
+    writer = csv.DictWriter(buffer, fieldnames=columns, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if isinstance(row.get(k), float) and math.isnan(row[k]) else row.get(k)) for k in columns})
+    write_atomic(path, buffer.getvalue())
 
 
-def plot_curves(path: Path, rows: list[dict[str, float]], *, title: str) -> None:
+def plot_curves(path: Path, rows: list[dict[str, float]], *, title: str, eval_episodes: int = 5) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -261,14 +293,12 @@ def plot_curves(path: Path, rows: list[dict[str, float]], *, title: str) -> None
     ax.plot(episodes, rewards, color="tab:blue", alpha=0.3, lw=0.8, label="training episode")
     ax.plot(episodes[window - 1 :], rolling, color="tab:blue", lw=1.8, label=f"training, {window}-episode mean")
     if evals:
-        ax.plot(*zip(*evals), "o-", color="tab:red", ms=4, lw=1.2, label="evaluation (5 greedy episodes)")
+        ax.plot(*zip(*evals), "o-", color="tab:red", ms=4, lw=1.2, label=f"evaluation ({eval_episodes} greedy episodes)")
     ax.set_xlabel("episode")
     ax.set_ylabel("mean reward")
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp)
+    save_figure(fig, path)
     plt.close(fig)
-    tmp.replace(path)

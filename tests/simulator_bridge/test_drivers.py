@@ -195,3 +195,18 @@ def test_profile_fails_cleanly_on_bad_files(tmp_path: Path, default_scenario_dir
     _one_line_error(capsys, code)
     code = main(["drivers", "profile", "--trajectories", str(all_bad), "--scenario", str(tmp_path / "nowhere")])
     _one_line_error(capsys, code, "does not exist")
+
+
+def test_truth_files_are_written_whole_and_readable_by_others(tmp_path: Path) -> None:
+    import stat
+
+    from simulator_bridge.drivers import _write_json_atomic
+
+    path = tmp_path / "driver00.truth.json"
+    _write_json_atomic(path, {"format": 1, "seed": 3})
+    assert path.read_text() == '{\n "format": 1,\n "seed": 3\n}\n'
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+    with pytest.raises(TypeError):
+        _write_json_atomic(path, {"format": 1, "bad": object()})
+    assert json.loads(path.read_text()) == {"format": 1, "seed": 3}  # the previous file, whole
+    assert [p.name for p in tmp_path.iterdir()] == ["driver00.truth.json"]

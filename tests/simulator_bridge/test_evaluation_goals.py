@@ -31,11 +31,19 @@ def policy(
     }  # fmt: skip
 
 
+def paired(mine: float, theirs: float, pairs: int, delay: float = 0.0, baseline_delay: float = 0.0, arrived: float = 1.0) -> dict[str, Any]:
+    """A ``paired_realized`` result: realized means over ``pairs`` requests that arrived under both."""
+    return {
+        "pairs": pairs, "realized_mean_s": mine, "baseline_realized_mean_s": theirs, "realized_ratio": mine / theirs - 1.0,
+        "request_to_arrival_mean_s": mine + delay, "baseline_request_to_arrival_mean_s": theirs + baseline_delay,
+        "request_to_arrival_ratio": (mine + delay) / (theirs + baseline_delay) - 1.0,
+        "arrived_share": arrived, "baseline_arrived_share": 1.0, "difference": None,
+    }  # fmt: skip
+
+
 def report() -> dict[str, Any]:
     sat = {"dpm-v1": 0.5, "dpm-v2": 0.7}
-    return {
-        "scenario": "hand", "seeds": 1, "requests_per_episode": 1, "bundles": ["generic@1", "dpm-v1@1", "dpm-v2@1"],
-        "periods": {"afternoon": {
+    stats = {
             # Insertion waits: 20 s for shortest distance, 10 s generic, none for dpm-v1, 5 s dpm-v2.
             "shortest-distance": policy(0.60, 0.0, 150.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}, depart_delay=20.0),
             "fastest": policy(0.84, 0.55, 138.0, sat, {"dpm-v1": 0.0, "dpm-v2": 0.0}),
@@ -58,7 +66,17 @@ def report() -> dict[str, Any]:
             "most-satisfying[dpm-v1]": policy(0.7, 0.3, 170.0, {"dpm-v1": 0.625, "dpm-v2": 0.7}, {"dpm-v1": 0.25, "dpm-v2": 0.0}),
             # the most satisfying candidate within 10 % of the fastest Ta: +3 % for dpm-v2 at 147 / 140 - 1 = +5 %
             "most-satisfying-within-10%[dpm-v2]": policy(0.8, 0.5, 147.0, {"dpm-v1": 0.5, "dpm-v2": 0.721}, {"dpm-v1": 0.0, "dpm-v2": 0.03}),
-        }},
+    }  # fmt: skip
+    # The goals read the paired comparisons. Here every vehicle arrived under generic and shortest
+    # distance (3 pairs), so the paired means are the policies' own: 140 against 150 s.
+    stats["generic"]["realized_vs_shortest"] = paired(140.0, 150.0, 3, delay=10.0, baseline_delay=20.0)
+    # dpm-v1 and dpm-v2 arrived 2 of 3: 150 / 140 and 160 / 140 on the 2 pairs.
+    stats["dpm-v1"]["realized_vs_generic"] = paired(150.0, 140.0, 2, baseline_delay=10.0, arrived=2 / 3)
+    stats["dpm-v2"]["realized_vs_generic"] = paired(160.0, 140.0, 2, delay=5.0, baseline_delay=10.0, arrived=2 / 3)
+    stats["most-satisfying-within-10%[dpm-v2]"]["realized_vs_generic"] = paired(147.0, 140.0, 3)
+    return {
+        "scenario": "hand", "seeds": 1, "requests_per_episode": 3, "bundles": ["generic@1", "dpm-v1@1", "dpm-v2@1"],
+        "periods": {"afternoon": stats},
     }  # fmt: skip
 
 
@@ -89,26 +107,30 @@ def test_goal_checks_on_worked_numbers() -> None:
     # insertion wait: generic 140 + 10 = 150 s against shortest distance's 150 + 20 = 170 s, dpm-v1
     # 150 + 0 = 150 s (+0 % against 150 s), dpm-v2 160 + 5 = 165 s (+10 %).
     assert checks["generic: realized travel time (s) below shortest distance's"]["bound"] == (
-        "< 150.0 (from the request, with the departure delay: 150.0 against 170.0)"
+        "< 150.0 (paired on the 3 requests that arrived under both (arrived 100% against 100%); "
+        "from the request, with the departure delay: 150.0 against 170.0)"
     )
     # The realized-time goal quotes what satisfaction a 10 % time budget leaves, where it was measured.
     assert checks["dpm-v2: realized travel time against generic"]["bound"] == (
-        "<= +10% (from the request, with the departure delay: +10%; "
-        "most satisfying candidate within +10% of the fastest Ta: +3% satisfaction, +5% realized)"
+        "<= +10% (paired on the 2 requests that arrived under both (arrived 67% against 100%); from the request, with the departure delay: +10%; "
+        "most satisfying candidate within +10% of the fastest Ta: +3% satisfaction, +5% realized (paired on 3))"
     )
-    assert checks["dpm-v1: realized travel time against generic"]["bound"] == "<= +10% (from the request, with the departure delay: +0%)"
+    assert checks["dpm-v1: realized travel time against generic"]["bound"] == (
+        "<= +10% (paired on the 2 requests that arrived under both (arrived 67% against 100%); from the request, with the departure delay: +0%)"
+    )
     # Without a paired comparison in the report, the bound is greedy's mean alone.
     assert checks["generic: mean reward (generic weights) at least greedy best-of-K's"]["bound"] == ">= 0.860"
 
 
 def test_paired_difference_on_worked_numbers() -> None:
-    # Episode a: differences 0.01, 0.01; b: 0.02; c: 0.03, 0.03, 0.03. Mean over the six
-    # requests (0.02 + 0.02 + 0.09) / 6 = 0.0216667. Episode means 0.01, 0.02, 0.03: centre
-    # 0.02, sd 0.01, se 0.01 / sqrt(3) = 0.0057735, t(0.975, 2) = 4.3027, half-width 0.024841.
+    # Episode a: differences 0.01, 0.01; b: 0.02; c: 0.03, 0.03, 0.03. Episode means 0.01, 0.02,
+    # 0.03: centre 0.02, sd 0.01, se 0.01 / sqrt(3) = 0.0057735, t(0.975, 2) = 4.3027, half-width
+    # 0.024841. The point estimate is that centre, not the mean over the six requests
+    # ((0.02 + 0.02 + 0.09) / 6 = 0.0216667), which episode c's three requests pull off it.
     mine = [0.51, 0.61, 0.72, 0.83, 0.43, 0.93]
     theirs = [0.50, 0.60, 0.70, 0.80, 0.40, 0.90]
     result = paired_difference(mine, theirs, ["a", "a", "b", "c", "c", "c"])
-    assert result["mean_difference"] == pytest.approx(0.0216667, abs=1e-6)
+    assert result["mean_difference"] == pytest.approx(0.02, abs=1e-9)
     assert result["ci95"] == pytest.approx([0.02 - 0.024841, 0.02 + 0.024841], abs=1e-5)
     assert (result["episodes"], result["requests"]) == (3, 6)
     # One episode gives a mean and no interval.

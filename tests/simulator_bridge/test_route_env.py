@@ -162,14 +162,20 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     ceiling = stats["most-satisfying[dpm-v1]"]["satisfaction_improvement_vs_generic"]["dpm-v1"]
     bounds = {c["goal"]: c["bound"] for c in report["goals"]}
     assert bounds["dpm-v1: satisfaction gain over generic"] == f">= 17% (paper; most satisfying of the K candidates, the bound: {ceiling:.0%})"
-    # The realized-time goal quotes the most satisfying candidate within a 10 % time budget.
+    # The realized-time goal is paired with the generic model's vehicles, and quotes the most
+    # satisfying candidate within a 10 % time budget, paired the same way.
+    assert report["generic_policy"] == "generic"
     budgeted = stats["most-satisfying-within-10%[dpm-v1]"]
-    trade = budgeted["realized_time_mean_s"] / stats["generic"]["realized_time_mean_s"] - 1.0
-    from_request = stats["dpm-v1"]["request_to_arrival_mean_s"] / stats["generic"]["request_to_arrival_mean_s"] - 1.0
+    vs, trade = stats["dpm-v1"]["realized_vs_generic"], budgeted["realized_vs_generic"]
+    assert vs["baseline"] == "generic" and 0 < vs["pairs"] <= SMALL.requests_per_episode
     assert bounds["dpm-v1: realized travel time against generic"] == (
-        f"<= +10% (from the request, with the departure delay: {from_request:+.0%}; most satisfying candidate within +10% of the fastest Ta: "
-        f"{budgeted['satisfaction_improvement_vs_generic']['dpm-v1']:+.0%} satisfaction, {trade:+.0%} realized)"
+        f"<= +10% (paired on the {vs['pairs']} requests that arrived under both (arrived {vs['arrived_share']:.0%} against "
+        f"{vs['baseline_arrived_share']:.0%}); from the request, with the departure delay: {vs['request_to_arrival_ratio']:+.0%}; "
+        f"most satisfying candidate within +10% of the fastest Ta: {budgeted['satisfaction_improvement_vs_generic']['dpm-v1']:+.0%} "
+        f"satisfaction, {trade['realized_ratio']:+.0%} realized (paired on {trade['pairs']}))"
     )
+    measured = {c["goal"]: c["measured"] for c in report["goals"]}["dpm-v1: realized travel time against generic"]
+    assert measured == pytest.approx(vs["realized_ratio"], abs=1e-4)
     for name, s in stats.items():
         assert s["requests"] == SMALL.requests_per_episode, name
         assert 0.0 <= s["mean_reward_generic_weights"] <= 1.0
@@ -181,6 +187,13 @@ def test_training_writes_a_valid_bundle_and_curves(scenario: Scenario, tmp_path:
     assert (tmp_path / "eval" / "report.md").read_text().startswith("# Evaluation")
     rows = list(csv.DictReader((tmp_path / "eval" / "requests.csv").open()))
     assert len(rows) == len(stats) * SMALL.requests_per_episode
+    # Each row names its request, so that rows pair across policies: the same request, the same trip.
+    assert [r["index"] for r in rows[: SMALL.requests_per_episode]] == [str(i) for i in range(SMALL.requests_per_episode)]
+    trips = {(r["seed"], r["index"]): (r["source"], r["destination"]) for r in rows if r["policy"] == "shortest-distance"}
+    assert all(trips[(r["seed"], r["index"])] == (r["source"], r["destination"]) for r in rows)
+    # report.json is strict JSON (no NaN), and nothing but the outputs is left in the folder.
+    json.loads((tmp_path / "eval" / "report.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in report.json"))
+    assert not [p.name for p in (tmp_path / "eval").iterdir() if p.name.endswith(".tmp")]
     assert np.isfinite([float(r["realized_time"]) for r in rows if r["realized_time"]]).all()
     # Realized time starts at the insertion; the time from the request adds the wait for it.
     for name, s in stats.items():

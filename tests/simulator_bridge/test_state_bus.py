@@ -304,3 +304,37 @@ def test_bus_calls_after_the_server_vanished_raise_redis_unavailable(tmp_path) -
     with pytest.raises(RedisUnavailableError):
         bus.latest()
     assert time.monotonic() - started < 5.0
+
+
+
+class _FailingPubSub:
+    """A pub/sub whose SUBSCRIBE fails (``fail_on="subscribe"``) or is never confirmed."""
+
+    def __init__(self, fail_on: str) -> None:
+        self.fail_on = fail_on
+        self.closed = 0
+
+    def subscribe(self, channel: str) -> None:
+        if self.fail_on == "subscribe":
+            raise redis.ConnectionError("Connection reset by peer")
+
+    def get_message(self, timeout: float = 0.0) -> None:
+        return None
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+@pytest.mark.parametrize("fail_on", ["subscribe", "confirmation"])
+def test_a_subscribe_that_fails_gives_its_connection_back(fail_on: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The caller gets an exception, not a subscription it could close: the connection SUBSCRIBE
+    # took must be closed before the error leaves the constructor.
+    monkeypatch.setattr("simulator_bridge.state_bus.RedisStateSubscription._SUBSCRIBE_CONFIRM_TIMEOUT_S", 0.05)
+    client = redis.Redis(host="127.0.0.1", port=_closed_port())
+    pubsub = _FailingPubSub(fail_on)
+    monkeypatch.setattr(client, "pubsub", lambda: pubsub)
+    bus = RedisStateBus(client, namespace="leak")
+    expected = "Connection reset by peer" if fail_on == "subscribe" else "no confirmation of SUBSCRIBE"
+    with pytest.raises(RedisUnavailableError, match=expected):
+        bus.subscribe()
+    assert pubsub.closed == 1
