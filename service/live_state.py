@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from models.errors import EdgerouteError
+from models.errors import EdgerouteError, SnapshotFormatError
 from models.network import RoadNetwork
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
@@ -64,23 +64,36 @@ class LiveState:
         self._lock = threading.Lock()
 
     def publish(self, snapshot: Snapshot) -> bool:
-        """Make ``snapshot`` the latest; False (and logged) when it is for another network."""
+        """Make ``snapshot`` the latest; False (and logged) when it is for another network or broken.
+
+        A broken snapshot (NaN or infinite speeds, which the smoother refuses before changing its
+        average) is skipped like a foreign one: the last good snapshot stays in use and the feed
+        carries on, rather than the bridge thread stopping on one bad step.
+        """
         if snapshot.fingerprint != self.network.fingerprint or snapshot.num_edges != self.network.num_edges:
-            with self._lock:
-                self._rejected += 1
-                first = self._rejected == 1
-            if first:
-                log.error(
-                    "ignoring live state for network %s… (%d edges): this node serves %s… (%d edges); "
-                    "run the bridge on the same scenario as the service",
-                    snapshot.fingerprint[:12], snapshot.num_edges, self.network.fingerprint[:12], self.network.num_edges,
-                )  # fmt: skip
+            self._reject(
+                "ignoring live state for network %s… (%d edges): this node serves %s… (%d edges); "
+                "run the bridge on the same scenario as the service",
+                snapshot.fingerprint[:12], snapshot.num_edges, self.network.fingerprint[:12], self.network.num_edges,
+            )  # fmt: skip
             return False
-        smoothed = self._travel_times.update(snapshot)
+        try:
+            smoothed = self._travel_times.update(snapshot)
+        except SnapshotFormatError as exc:
+            self._reject("ignoring a broken live-state snapshot, serving the last good one: %s", exc)
+            return False
         with self._lock:
             self._latest = smoothed
             self._unreachable = None
         return True
+
+    def _reject(self, message: str, *args: object) -> None:
+        # Logged once: a misconfigured bridge repeats the same fault on every step.
+        with self._lock:
+            self._rejected += 1
+            first = self._rejected == 1
+        if first:
+            log.error(message, *args)
 
     def mark_unreachable(self, reason: str) -> None:
         """The state source stopped answering: keep the last snapshot but report it stale."""
@@ -107,7 +120,7 @@ class LiveState:
 
     @property
     def rejected(self) -> int:
-        """Snapshots refused because they belong to another network."""
+        """Snapshots refused: taken on another network, or broken (see ``publish``)."""
         return self._rejected
 
     @property
