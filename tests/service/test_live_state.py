@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+
 from models.network import RoadNetwork, classify_road_type
 from models.snapshot import Snapshot
 from service.live_state import LiveState
