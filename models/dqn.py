@@ -122,6 +122,11 @@ class DQNConfig:
         end = self.learning_rate_end
         if end is not None and (isinstance(end, bool) or not isinstance(end, (int, float)) or not math.isfinite(end) or not 0 < end <= self.learning_rate):
             raise ValueError(f"DQNConfig.learning_rate_end must be None or a finite number in (0, learning_rate], got {end!r}")
+        if end is not None and self.learning_rate_decay_updates < 1:
+            raise ValueError(
+                "DQNConfig.learning_rate_end needs learning_rate_decay_updates >= 1 (the gradient steps over which "
+                f"the step size falls to it), got {self.learning_rate_decay_updates}; or leave learning_rate_end None"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -219,6 +219,11 @@ def test_config_rejects_bad_values(field: str, value: object, message: str) -> N
         DQNConfig(**{field: value})
 
 
+def test_an_annealed_step_size_needs_steps_to_fall_over() -> None:
+    with pytest.raises(ValueError, match=r"learning_rate_end needs learning_rate_decay_updates >= 1"):
+        DQNConfig(learning_rate=1e-3, learning_rate_end=1e-4)
+
+
 def test_config_dict_round_trip() -> None:
     config = DQNConfig(gamma=0.3, seed=7)
     assert DQNConfig.from_dict(config.to_dict()) == config
