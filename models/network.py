@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import NetworkError, UnknownJunctionError
+from models.errors import NetworkError, RouteQueryError, UnknownJunctionError
 
 ROAD_STRAIGHT, ROAD_CURVED = 0, 1
 JUNCTION_SIMPLE, JUNCTION_COMPLEX = 0, 1
@@ -454,19 +454,30 @@ class RoadNetwork:
         lon, lat = self._proj(np.asarray(x) - self.net_offset[0], np.asarray(y) - self.net_offset[1], inverse=True)
         return np.asarray(lon), np.asarray(lat)
 
+    def lonlat_point_to_xy(self, lon: float, lat: float) -> tuple[float, float]:
+        """One WGS84 point in the net's frame, metres; RouteQueryError when it has no place there.
+
+        The net's projection (a UTM zone, usually) has no answer for points far outside its zone:
+        pyproj then returns (inf, inf) rather than raising, so a valid lon/lat from the other side
+        of the world must be refused here, before it reaches a nearest-neighbour search.
+        """
+        if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+            raise RouteQueryError(f"({lon}, {lat}) is not a valid lon/lat pair: lon must be in [-180, 180], lat in [-90, 90]")
+        x, y = (float(v) for v in self.lonlat_to_xy(lon, lat))
+        if not (math.isfinite(x) and math.isfinite(y)):
+            raise RouteQueryError(f"the point (lon {lon}, lat {lat}) is too far from this network for its map projection to place it; give a point near the network")
+        return x, y
+
     def snap_xy(self, x: float, y: float) -> tuple[int, float]:
         """Nearest junction to a point in the net's frame: (junction index, distance in metres)."""
         if not (math.isfinite(x) and math.isfinite(y)):
-            raise ValueError(f"point ({x}, {y}) is not finite")
+            raise RouteQueryError(f"point ({x}, {y}) is not finite")
         dist, idx = self._kdtree.query([x, y])
         return int(idx), float(dist)
 
     def snap_lonlat(self, lon: float, lat: float) -> tuple[int, float]:
         """Nearest junction to a WGS84 point: (junction index, distance in metres)."""
-        if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
-            raise ValueError(f"({lon}, {lat}) is not a valid lon/lat pair")
-        x, y = self.lonlat_to_xy(lon, lat)
-        return self.snap_xy(float(x), float(y))
+        return self.snap_xy(*self.lonlat_point_to_xy(lon, lat))
 
     def bounds(self) -> tuple[float, float, float, float]:
         lo, hi = self.junction_xy.min(axis=0), self.junction_xy.max(axis=0)

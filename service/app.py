@@ -116,6 +116,13 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await BodyLimitMiddleware._too_large(limit, scope, receive, counting_send)
+        except Exception:
+            # Starlette's outermost ServerErrorMiddleware answers this one with the 500
+            # (service.errors' handler for Exception), outside this middleware, so that response
+            # never passes counting_send; it sends nothing once a response has started.
+            if not started and resources is not None:
+                resources.metrics.http_requests.inc("500")
+            raise
 
     @staticmethod
     async def _too_large(limit: int, scope: Scope, receive: Receive, send: Send) -> None:
@@ -220,6 +227,7 @@ async def open_resources(settings: Settings) -> Resources:
     stores = await open_stores(
         settings.redis_url, namespace=settings.state_namespace, timeout_s=settings.redis_timeout_s, push_queue_size=settings.push_queue_size
     )
+    resources: Resources | None = None
     try:
         planner = await asyncio.to_thread(Planner, network, k=settings.k, incremental=prefers_incremental(network))
         live = LiveState(network, stale_after_s=settings.stale_after_s)
@@ -252,7 +260,12 @@ async def open_resources(settings: Settings) -> Resources:
         )
         return resources
     except BaseException:
-        await stores.close()
+        if resources is None:
+            await stores.close()
+        else:
+            # The state feed's threads (the SUMO bridge, the followers) and the tasks started so
+            # far would outlive a failed start; libsumo's one simulation per process would stay taken.
+            await close_resources(resources)
         raise
 
 
@@ -266,13 +279,16 @@ def _start_state_feed(resources: Resources) -> None:
 
         bus = MemoryStateBus()
         bridge = EmbeddedBridge(settings.scenario_dir, settings.period, bus, speed=settings.bridge_speed).start()
+        resources.background.append(bridge)  # at once, so that a failure from here on still stops it
         follower = BusFollower(resources.live, bus.subscribe, name="embedded-state").start()
         # The follower stops first so nothing reads a bus whose publisher is shutting down.
-        resources.background += [follower, bridge]
+        resources.background.insert(resources.background.index(bridge), follower)
         return
     subscribe, close = _redis_state_subscriber(settings)
+    resources.background.append(_Closer(close))
     follower = BusFollower(resources.live, subscribe, name="redis-state").start()
-    resources.background += [follower, _Closer(close)]
+    # The follower stops before its client is closed under it.
+    resources.background.insert(len(resources.background) - 1, follower)
 
 
 class _Closer:

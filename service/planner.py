@@ -71,12 +71,7 @@ from models.preferences import PreferenceError, PreferenceVector, most_similar, 
 from models.qnet import BasePass, QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
-
-DEFAULT_SIMILARITY_THRESHOLD = 0.75
-"""Least similarity at which a preference bundle serves a driver. Similarity is the weighted share
-of matching attributes: with the paper's two priorities (weights 2, 2, 1, 1) one unprioritised
-mismatch scores 5/6 and still passes, one prioritised mismatch scores 4/6 and falls back to the
-generic model; without priorities one mismatch of four scores exactly 0.75 and passes."""
+from service.settings import DEFAULT_SIMILARITY_THRESHOLD  # one default for the service and direct callers
 
 MAX_CACHED_MODELS = 8
 """Base passes kept (one per model ref): the active generic and preference models plus a few

@@ -54,11 +54,10 @@ from models.paths import edge_costs, free_flow_route_time, junction_costs
 from models.preferences import ATTRIBUTES, VOCABULARY, edge_attribute_codes
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
+from service.settings import DEFAULT_REPLAN_ETA_MARGIN
 
-DEFAULT_ETA_MARGIN = 0.25
-"""ETA margin used when the caller gives none: a remaining route 25 % slower than both its free-flow
-time and its planned time is worth re-planning (below that, the churn of new routes costs drivers
-more than the few seconds it saves)."""
+DEFAULT_ETA_MARGIN = DEFAULT_REPLAN_ETA_MARGIN
+"""ETA margin used when the caller gives none: the service's default (``service.settings``)."""
 
 
 class ReplanReason(str, enum.Enum):

@@ -18,6 +18,8 @@ and nobody else can.
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -28,6 +30,21 @@ from models.errors import EdgerouteError
 
 #: A key shorter than this is guessable; the service refuses to start with one.
 MIN_KEY_LENGTH = 16
+
+DEFAULT_SIMILARITY_THRESHOLD = 0.7
+"""Least similarity at which a preference bundle serves a driver (``EDGEROUTE_SIMILARITY_THRESHOLD``;
+``service.planner`` uses it when no threshold is passed). Similarity is the weighted share of
+matching attributes: with the paper's two priorities (weights 2, 2, 1, 1) one unprioritised mismatch
+scores 5/6 and still passes, one prioritised mismatch scores 4/6 and falls back to the generic model;
+without priorities one mismatch of four scores 0.75 and passes."""
+
+DEFAULT_REPLAN_ETA_MARGIN = 0.5
+"""ETA margin (``EDGEROUTE_REPLAN_ETA_MARGIN``; ``service.replan`` uses it when no margin is passed):
+a remaining route more than 50 % slower than both its free-flow time and its planned time is
+re-planned. Each new route costs the driver some attention, so only a clear slowdown earns one."""
+
+#: What a state namespace may be: models.keys refuses ':' and whitespace, this keeps it to plain names.
+STATE_NAMESPACE_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
 
 
 class SettingsError(EdgerouteError, ValueError):
@@ -90,15 +107,15 @@ class Settings(BaseSettings):
     """Live state older than this (wall clock) is stale: routes say so and /readyz is false."""
     redis_timeout_s: float = Field(default=0.5, gt=0, le=30)
     """Socket timeout of one Redis call; a route gives up on a store after twice this."""
-    similarity_threshold: float = Field(default=0.7, ge=0, le=1)
+    similarity_threshold: float = Field(default=DEFAULT_SIMILARITY_THRESHOLD, ge=0, le=1)
     """Least cosine similarity between a driver and a preference bundle for that bundle to be chosen."""
-    replan_eta_margin: float = Field(default=0.5, gt=0, le=10)
+    replan_eta_margin: float = Field(default=DEFAULT_REPLAN_ETA_MARGIN, gt=0, le=10)
     """Re-plan when the ETA along the remaining route exceeds its ideal time by this fraction."""
     replan_cooldown_s: float = Field(default=15.0, ge=0, le=3600)
     """Least wall time between two ETA-triggered re-plans of one vehicle (stops re-plan storms in a jam)."""
     k: int = Field(default=4, ge=1, le=8)
     """Candidate paths scored per route when the request does not say."""
-    state_namespace: str = Field(default="default", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    state_namespace: str = Field(default="default", pattern=STATE_NAMESPACE_PATTERN)
     """Redis key namespace shared with the bridge (``edgeroute:<namespace>:...``)."""
 
     registry_poll_s: float = Field(default=0.25, gt=0, le=0.5)
@@ -154,3 +171,20 @@ class Settings(BaseSettings):
     @property
     def keys_configured(self) -> bool:
         return bool(self.vehicle_api_keys or self.operator_api_keys)
+
+
+
+def state_namespace_setting() -> str:
+    """The namespace the service follows (``EDGEROUTE_STATE_NAMESPACE``, else the default).
+
+    For ``edgeroute bridge``, which must publish where the service reads but has no use for the
+    other settings: an API key only the service needs must not stop the bridge, so this reads the
+    one variable, with ``Settings``' own default and pattern. SettingsError when it is invalid.
+    """
+    value = os.environ.get("EDGEROUTE_STATE_NAMESPACE", Settings.model_fields["state_namespace"].default)
+    if not re.fullmatch(STATE_NAMESPACE_PATTERN, value):
+        raise SettingsError(
+            f"invalid service setting EDGEROUTE_STATE_NAMESPACE={value!r}: it must be 1 to 64 letters, digits, "
+            "'_', '.' or '-'"
+        )
+    return value

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 
 
@@ -35,6 +36,22 @@ def _realtime_factor(text: str) -> float:
     return value
 
 
+def _namespace(text: str) -> str:
+    from service.settings import STATE_NAMESPACE_PATTERN
+
+    # The service's own rule, so that the bridge cannot publish under a name it would refuse to follow.
+    if not re.fullmatch(STATE_NAMESPACE_PATTERN, text):
+        raise argparse.ArgumentTypeError(f"{text!r} must be 1 to 64 letters, digits, '_', '.' or '-'")
+    return text
+
+
+def bridge_namespace(args: argparse.Namespace) -> str:
+    """--namespace, else the namespace the service follows (EDGEROUTE_STATE_NAMESPACE, else 'default')."""
+    from service.settings import state_namespace_setting
+
+    return args.namespace if args.namespace is not None else state_namespace_setting()
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "bridge",
@@ -48,6 +65,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--scenario", required=True, metavar="DIR", help="scenario folder (edgeroute scenario build)")
     parser.add_argument("--period", required=True, metavar="P", help="demand period: morning, afternoon or evening")
     parser.add_argument("--redis", metavar="URL", help="publish to this Redis (redis://host:port/db) instead of in memory")
+    parser.add_argument(
+        "--namespace",
+        type=_namespace,
+        metavar="NS",
+        help="Redis key namespace to publish under (default: EDGEROUTE_STATE_NAMESPACE, the one the service follows, else 'default')",
+    )
     parser.add_argument(
         "--publish-every", type=_whole_seconds, default=1.0, metavar="SECONDS", help="simulated seconds between snapshots (default 1)"
     )
@@ -75,9 +98,10 @@ def run_bridge(args: argparse.Namespace) -> int:
     from simulator_bridge.simulation import Simulation
     from simulator_bridge.state_bus import MemoryStateBus, RedisStateBus, StateBus
 
+    namespace = bridge_namespace(args)  # first: a bad setting is reported before SUMO starts
     scenario = Scenario.load(args.scenario)
     simulation = Simulation(scenario, args.period, seed=args.seed)
-    bus: StateBus = RedisStateBus(connect(args.redis)) if args.redis else MemoryStateBus()
+    bus: StateBus = RedisStateBus(connect(args.redis), namespace=namespace) if args.redis else MemoryStateBus()
     publisher = StatePublisher(
         simulation,
         bus,
@@ -86,7 +110,7 @@ def run_bridge(args: argparse.Namespace) -> int:
         report_every=args.status_every,
         realtime_factor=args.realtime_factor,
     )
-    where = args.redis or "the in-memory bus"
+    where = f"{args.redis} (namespace {namespace})" if args.redis else "the in-memory bus"
     pace = "as fast as possible" if args.realtime_factor == 0 else f"at {args.realtime_factor:g}x real time"
     print(
         f"bridge: {scenario.root} period {args.period}, {scenario.network.num_edges} edges, "

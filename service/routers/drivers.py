@@ -9,7 +9,9 @@ is one, else a complete derived one (see ``routes.effective_preference``).
 A trajectory upload is streamed to a temporary file as it arrives (the body-size middleware stops
 it at ``max_upload_bytes``). Up to ``async_upload_bytes`` it is profiled before the answer (201);
 above, the answer is 202 with a job to poll at ``GET /v1/jobs/{id}``. Jobs are kept in the profile
-store under ``job:<id>`` (driver ids cannot contain ':'), so any worker can answer the poll.
+store under ``models.keys.profile_job_field`` (``job:<id>``; driver ids cannot contain ':'), so any
+worker can answer the poll. A job that a shutdown cancels is recorded as failed (best effort), so a
+poll does not see it running forever.
 """
 
 from __future__ import annotations
@@ -27,12 +29,13 @@ from fastapi import APIRouter, Path as PathParam, Request, Response
 from fastapi.responses import JSONResponse
 
 from models.errors import EdgerouteError
+from models.keys import profile_job_field
 from models.network import RoadNetwork
 from models.preferences import PreferenceVector
 from models.profiling import profile_trajectory_file
 from service.deps import Principal, ResourcesDep, VehicleAuth
 from service.errors import ProblemError
-from service.routers.routes import effective_preference
+from service.routers.routes import bounded, effective_preference
 from service.schemas import ID_PATTERN, JobPublic, PreferencesCreate, PreferencesPublic, TrajectoryResultPublic
 
 log = logging.getLogger("edgeroute.service.drivers")
@@ -70,7 +73,7 @@ def profile_public(driver_id: str, record: dict[str, Any]) -> dict[str, Any]:
 
 
 def job_key(job_id: str) -> str:
-    return f"job:{job_id}"
+    return profile_job_field(job_id)
 
 
 def _profile(path: Path, network: RoadNetwork) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -91,14 +94,24 @@ class JobRunner:
 
     def __init__(self, resources_ref: Any) -> None:
         self._resources = resources_ref
-        self._tasks: set[asyncio.Task[None]] = set()
+        # Each running job with what close() needs if it cancels it: the record and the upload.
+        self._tasks: dict[asyncio.Task[None], tuple[dict[str, Any], Path]] = {}
 
     async def submit(self, driver_id: str, path: Path) -> dict[str, Any]:
+        """Record a pending job for the upload at ``path`` and start it; the job owns the file.
+
+        When the job cannot be recorded (the store is down) nothing will ever read the file, so it
+        is removed before the error goes on.
+        """
         job = {"job_id": uuid.uuid4().hex, "driver_id": driver_id, "status": "pending", "created_at": time.time()}
-        await self._resources().stores.profiles.put(job_key(job["job_id"]), job)
-        task = asyncio.create_task(self._run(job, path), name=f"profile-{job['job_id']}")
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
+        try:
+            await self._resources().stores.profiles.put(job_key(job["job_id"]), job)
+            task = asyncio.create_task(self._run(job, path), name=f"profile-{job['job_id']}")
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        self._tasks[task] = (job, path)
+        task.add_done_callback(lambda done: self._tasks.pop(done, None))
         return job
 
     async def _run(self, job: dict[str, Any], path: Path) -> None:
@@ -127,10 +140,24 @@ class JobRunner:
         return await self._resources().stores.profiles.get(job_key(job_id))
 
     async def close(self) -> None:
-        for task in list(self._tasks):
+        """Cancel the running jobs; record each as failed and remove its upload."""
+        cancelled = dict(self._tasks)
+        for task in cancelled:
             task.cancel()
-        if self._tasks:
-            await asyncio.gather(*self._tasks, return_exceptions=True)
+        if not cancelled:
+            return
+        await asyncio.gather(*cancelled, return_exceptions=True)
+        resources = self._resources()
+        for task, (job, path) in cancelled.items():
+            if not task.cancelled():
+                continue  # it finished on its own before the cancellation reached it
+            # A task cancelled before its first step never ran _run's finally.
+            path.unlink(missing_ok=True)
+            failed = {**job, "status": "failed", "finished_at": time.time(), "error": "the server shut down before this job finished; upload the file again"}
+            try:
+                await bounded(resources.stores.profiles.put(job_key(job["job_id"]), failed), 2 * resources.settings.redis_timeout_s)
+            except Exception as exc:  # best effort: the stores may be the reason for the shutdown
+                log.warning("could not record trajectory job %s as cancelled: %s", job["job_id"], exc)
 
 
 # ---- preferences --------------------------------------------------------------------------------

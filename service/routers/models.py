@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import time
 from typing import Annotated, Any
 
@@ -23,6 +24,8 @@ from service.deps import OperatorAuth, ResourcesDep
 from service.errors import ProblemError
 from service.schemas import ActivationPublic, ModelIdPublic, ModelPublic
 from service.stores.base import BundleRecord
+
+log = logging.getLogger("edgeroute.service.models")
 
 router = APIRouter(prefix="/v1", tags=["models"])
 
@@ -74,6 +77,22 @@ async def activate_checked(resources: Any, bundle_id: str, version: int) -> dict
     return {"id": bundle_id, "active_version": version, "previous_version": previous}
 
 
+async def _remove_unactivated(resources: Any, bundle_id: str, version: int) -> None:
+    """Delete a just-uploaded version whose activation failed, unless the swap itself went through.
+
+    An activation can fail after the registry swapped (refreshing this worker, say); the version
+    then serves on every worker that polls the registry, and deleting it would leave its id with
+    no active version at all, so it is kept.
+    """
+    registry = resources.stores.registry
+    try:
+        if (await registry.active()).get(bundle_id) == version:
+            return
+        await registry.delete(bundle_id, version)
+    except Exception:
+        log.exception("could not remove bundle %s@%s after its activation failed", bundle_id, version)
+
+
 @router.post("/models", status_code=201, response_model=ModelPublic, summary="Upload a model bundle")
 async def upload_model(
     request: Request,
@@ -97,7 +116,13 @@ async def upload_model(
     registry = resources.stores.registry
     await registry.add(record, archive)
     if activate:
-        await activate_checked(resources, manifest.id, manifest.version)
+        try:
+            await activate_checked(resources, manifest.id, manifest.version)
+        except Exception:
+            # The client hears that the upload failed, so it must not stay stored: a retry would
+            # then meet a 409 for a bundle it was told was refused.
+            await _remove_unactivated(resources, manifest.id, manifest.version)
+            raise
     stored = await registry.get(manifest.id, manifest.version) or record
     body = model_public(stored, await registry.active(), _serving(resources))
     return JSONResponse(ModelPublic(**body).model_dump(), status_code=201, headers={"Location": f"/v1/models/{manifest.id}?version={manifest.version}"})

@@ -24,6 +24,7 @@ from service.errors import ProblemError
 from service.live_state import StateView
 from service.planner import RoutePlan
 from service.schemas import XY, LonLat, RouteCreate, RoutePublic
+from service.stores.base import StoreUnavailableError
 
 log = logging.getLogger("edgeroute.service.routes")
 
@@ -83,8 +84,16 @@ def effective_preference(profile: dict[str, Any] | None) -> PreferenceVector | N
 
 
 async def bounded(awaitable: Any, timeout_s: float) -> Any:
-    """Await a store call, giving up after ``timeout_s`` (asyncio.TimeoutError)."""
-    return await asyncio.wait_for(awaitable, timeout=timeout_s)
+    """Await a store call, giving up after ``timeout_s`` with StoreUnavailableError.
+
+    StoreUnavailableError is what a store raises when its backend fails, so callers handle a
+    backend that hangs exactly like one that is down (503, or a degraded answer), and a caller
+    that forgets the timeout cannot turn a slow Redis into a 500.
+    """
+    try:
+        return await asyncio.wait_for(awaitable, timeout=timeout_s)
+    except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
+        raise StoreUnavailableError(f"a store did not answer within {timeout_s:g} s; retry in a moment") from None
 
 
 async def load_profile(resources: Any, driver_id: str | None, degraded: list[str]) -> dict[str, Any] | None:
@@ -93,7 +102,7 @@ async def load_profile(resources: Any, driver_id: str | None, degraded: list[str
         return None
     try:
         return await bounded(resources.stores.profiles.get(driver_id), 2 * resources.settings.redis_timeout_s)
-    except (EdgerouteError, asyncio.TimeoutError, OSError) as exc:
+    except (EdgerouteError, OSError) as exc:
         degraded.append(f"driver profile unavailable ({type(exc).__name__}); the generic model was used")
         return None
 
@@ -188,15 +197,19 @@ async def create_route(body: RouteCreate, principal: VehicleAuth, resources: Res
 async def register_trip(
     resources: Any, vehicle_id: str, driver_id: str | None, destination: int, plan: RoutePlan, reason: str, view: StateView, answer: dict[str, Any]
 ) -> dict[str, Any]:
-    """Store the route as the vehicle's trip; ``registered`` is False when the store is down."""
+    """Store the route as the vehicle's trip; ``registered`` is False when the store is down, or
+    when a plan made meanwhile (another request for the vehicle) is its trip already."""
     timeout = 2 * resources.settings.redis_timeout_s
     trips = resources.stores.trips
     try:
         plan_id = await bounded(trips.next_plan_id(vehicle_id), timeout)
         trip = make_trip(vehicle_id, driver_id, destination, plan, plan_id, reason, resources.network, int(view.snapshot.seq))
-        await bounded(trips.put(vehicle_id, trip), timeout)
-    except (EdgerouteError, asyncio.TimeoutError, OSError) as exc:
+        stored = await bounded(trips.put(vehicle_id, trip), timeout)
+    except (EdgerouteError, OSError) as exc:
         answer["degraded"].append(f"trip not registered: the trip store did not answer ({type(exc).__name__})")
         return {"vehicle_id": vehicle_id, "plan_id": 0, "registered": False}
+    if not stored:
+        answer["degraded"].append(f"trip not registered: a newer plan than {plan_id} is the vehicle's trip (GET /v1/vehicles/{vehicle_id}/trip)")
+        return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": False}
     resources.vehicles.forget(vehicle_id)
     return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": True}

@@ -7,7 +7,9 @@ vehicle's trip under a new plan id (``TripStore.next_plan_id`` grows across work
 it through the push hub, which reaches the vehicle's WebSocket and SSE connections on any worker.
 
 Per-vehicle behaviour estimates live in the worker that receives the telemetry; a vehicle on a
-WebSocket stays on one worker, so its window is complete.
+WebSocket stays on one worker, so its window is complete. A vehicle's state is dropped when it
+arrives or starts a new trip, and at most ``MAX_VEHICLE_STATES`` are kept (least recently used
+go first), so vehicles that simply stop reporting cannot grow a worker's memory without bound.
 
 Slow consumers: each connection reads a bounded subscription; one that falls behind is dropped by
 the hub, and a WebSocket send that takes longer than ``push_send_timeout_s`` closes the socket.
@@ -22,7 +24,9 @@ import logging
 import math
 import re
 import time
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Annotated, Any
@@ -33,7 +37,7 @@ from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 
 from models.behaviour import BehaviourEstimator, TelemetrySample
-from models.errors import EdgerouteError, TrajectoryError
+from models.errors import EdgerouteError, RouteQueryError, TrajectoryError
 from models.network import RoadNetwork
 from service import replan
 from service.cancellation import raise_if_cancelling
@@ -56,6 +60,10 @@ LOCATOR_SPACING_M = 5.0
 #: A route edge this much further away than the nearest edge still wins (the opposite carriageway
 #: of a two-way road is a few metres away and must not read as a deviation).
 ROUTE_PREFERENCE_M = 8.0
+#: Vehicles whose state (behaviour window, position on the route, profile) one worker keeps; the
+#: least recently heard from is dropped beyond it. A state is a few kilobytes (one window of
+#: samples), so this bounds it to tens of megabytes, far more vehicles than an edge node serves.
+MAX_VEHICLE_STATES = 10_000
 
 
 class EdgeLocator:
@@ -112,10 +120,12 @@ class VehicleRuntime:
 
     def __init__(self, resources: Callable[[], Any]) -> None:
         self._resources = resources
-        self._states: dict[str, _VehicleState] = {}
+        self._states: OrderedDict[str, _VehicleState] = OrderedDict()  # least recently used first
         self._streams: dict[str, int] = {}
         self._locator: EdgeLocator | None = None
-        self._locks: dict[str, asyncio.Lock] = {}
+        # Per vehicle: the lock and how many tasks hold or wait for it. An idle vehicle needs no
+        # lock, so an entry lives only while someone uses it.
+        self._locks: dict[str, tuple[asyncio.Lock, list[int]]] = {}
 
     @property
     def locator(self) -> EdgeLocator:
@@ -136,19 +146,38 @@ class VehicleRuntime:
             self._streams[vehicle_id] = left
         else:
             self._streams.pop(vehicle_id, None)
-            lock = self._locks.get(vehicle_id)
-            if lock is not None and not lock.locked():
-                del self._locks[vehicle_id]
 
     @property
     def streaming(self) -> list[str]:
         return sorted(self._streams)
 
-    def _lock(self, vehicle_id: str) -> asyncio.Lock:
-        lock = self._locks.get(vehicle_id)
-        if lock is None:
-            lock = self._locks[vehicle_id] = asyncio.Lock()
-        return lock
+    @property
+    def tracked(self) -> list[str]:
+        """Vehicles whose state this worker keeps (at most MAX_VEHICLE_STATES), least recently used first."""
+        return list(self._states)
+
+    @property
+    def locked(self) -> list[str]:
+        """Vehicles with a sample or check in progress or waiting (each holds a lock entry)."""
+        return sorted(self._locks)
+
+    @asynccontextmanager
+    async def _lock(self, vehicle_id: str) -> AsyncIterator[None]:
+        """One sample (or ETA check) of a vehicle at a time."""
+        entry = self._locks.get(vehicle_id)
+        if entry is None:
+            entry = self._locks[vehicle_id] = (asyncio.Lock(), [0])
+        lock, users = entry
+        users[0] += 1
+        try:
+            async with lock:
+                yield
+        finally:
+            users[0] -= 1
+            # Counted, not lock.locked(): between a release and the next waiter's wake-up the
+            # lock reads unlocked, and a new lock made then would let two samples run at once.
+            if users[0] == 0:
+                del self._locks[vehicle_id]
 
     async def _trip(self, vehicle_id: str) -> dict[str, Any]:
         resources = self._resources()
@@ -159,6 +188,8 @@ class VehicleRuntime:
 
     def _state(self, vehicle_id: str, trip: dict[str, Any]) -> _VehicleState:
         state = self._states.get(vehicle_id)
+        if state is not None:
+            self._states.move_to_end(vehicle_id)
         if state is None or state.plan_id != int(trip.get("plan_id", 0)):
             previous = state
             state = _VehicleState(plan_id=int(trip.get("plan_id", 0)))
@@ -167,6 +198,8 @@ class VehicleRuntime:
                 state.estimator, state.profile, state.profile_loaded = previous.estimator, previous.profile, previous.profile_loaded
                 state.diverging, state.last_eta_replan = previous.diverging, previous.last_eta_replan
             self._states[vehicle_id] = state
+            while len(self._states) > MAX_VEHICLE_STATES:
+                self._states.popitem(last=False)
         return state
 
     async def _profile(self, state: _VehicleState, driver_id: str | None) -> dict[str, Any] | None:
@@ -175,7 +208,7 @@ class VehicleRuntime:
             if driver_id is not None:
                 try:
                     state.profile = await bounded(resources.stores.profiles.get(driver_id), 2 * resources.settings.redis_timeout_s)
-                except (EdgerouteError, asyncio.TimeoutError, OSError):
+                except (EdgerouteError, OSError):
                     return None  # try again with the next sample
             state.profile_loaded = True
         return state.profile
@@ -193,7 +226,10 @@ class VehicleRuntime:
         if isinstance(position, LonLat):
             if not network.is_georeferenced:
                 raise ProblemError(422, "this network has no geo-reference; send positions as {x, y} in metres", slug="not-georeferenced")
-            x, y = (float(v) for v in network.lonlat_to_xy(position.lon, position.lat))
+            try:
+                x, y = network.lonlat_point_to_xy(position.lon, position.lat)
+            except RouteQueryError as exc:
+                raise ProblemError(422, f"the position is not on this network: {exc}", slug="off-network") from None
         else:
             assert isinstance(position, XY)
             x, y = position.x, position.y
@@ -206,7 +242,10 @@ class VehicleRuntime:
     async def telemetry(self, vehicle_id: str, body: TelemetryCreate) -> dict[str, Any]:
         """Handle one sample: locate the vehicle, update its behaviour, and re-plan when a trigger fires."""
         async with self._lock(vehicle_id):
-            return await self._telemetry(vehicle_id, body)
+            result = await self._telemetry(vehicle_id, body)
+            if result["arrived"]:
+                self.forget(vehicle_id)  # the trip is over: nothing of its window is needed again
+            return result
 
     async def _telemetry(self, vehicle_id: str, body: TelemetryCreate) -> dict[str, Any]:
         resources = self._resources()
@@ -289,7 +328,11 @@ class VehicleRuntime:
         route = route_public(plan, source, target, view, [])
         route["trip"] = {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": True}
         new_trip = make_trip(vehicle_id, trip.get("driver_id"), destination, plan, plan_id, reason.value, network, int(view.snapshot.seq))
-        await bounded(trips.put(vehicle_id, new_trip), timeout)
+        if not await bounded(trips.put(vehicle_id, new_trip), timeout):
+            # A newer plan (another sample's re-plan, or a new route) was stored meanwhile; pushing
+            # this one would send the vehicle a plan that is not its trip.
+            log.info("re-plan %d (%s) of vehicle %s superseded by a newer plan", plan_id, reason.value, vehicle_id)
+            return None
         state.plan_id, state.position = plan_id, 0
         if reason is replan.ReplanReason.ETA:
             state.last_eta_replan = time.time()
@@ -319,7 +362,7 @@ class VehicleRuntime:
                         continue
                     if await self._replan(vehicle_id, trip, state, resources.network.edge_index[current], replan.ReplanReason.ETA, view):
                         pushed += 1
-                except (EdgerouteError, asyncio.TimeoutError, OSError) as exc:
+                except (EdgerouteError, OSError) as exc:
                     log.warning("ETA check of vehicle %s skipped: %s", vehicle_id, exc)
         return pushed
 
@@ -372,14 +415,20 @@ def _sse(message: dict[str, Any]) -> str:
 )
 async def vehicle_events(vehicle_id: VehicleIdPath, request: Request, principal: VehicleAuth, resources: ResourcesDep) -> StreamingResponse:
     """Each plan is one ``event: plan`` whose ``data`` is a PlanPublic; comments keep the stream alive."""
-    subscription = resources.stores.push.subscribe(vehicle_id)
+    push = resources.stores.push
     runtime: VehicleRuntime = resources.vehicles
-    runtime.stream_opened(vehicle_id)
     keepalive = resources.settings.sse_keepalive_s
 
     async def stream() -> Any:
-        iterator = subscription.__aiter__()
+        # Subscribed here, not in the handler: only a generator that has started runs its
+        # finally, and a response that is never sent (a client gone before the first byte) never
+        # starts it, so a subscription taken outside would be left open for good.
+        subscription = None
         try:
+            subscription = push.subscribe(vehicle_id)
+            runtime.stream_opened(vehicle_id)
+            iterator = subscription.__aiter__()
+            # Sent once subscribed: a client that has read it misses no plan published later.
             yield "retry: 2000\n: connected\n\n"
             while True:
                 raise_if_cancelling()
@@ -392,8 +441,10 @@ async def vehicle_events(vehicle_id: VehicleIdPath, request: Request, principal:
                     break
                 yield _sse(message)
         finally:
-            await subscription.close()
-            runtime.stream_closed(vehicle_id)
+            if subscription is not None:
+                # The registration first (no await): a cancellation during the close leaves no count behind.
+                runtime.stream_closed(vehicle_id)
+                await subscription.close()
 
     return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
@@ -456,11 +507,9 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
             except ProblemError as exc:
                 await send({"type": "error", "problem": problem_body(exc.status_code, str(exc.detail), slug=exc.slug)})
                 continue
-            except asyncio.TimeoutError:
-                # A bounded store call gave up (Redis hanging): this sample is lost, the link is not.
-                await send({"type": "error", "problem": problem_body(503, "a store did not answer in time; retry", slug="store-unavailable")})
-                continue
             except EdgerouteError as exc:
+                # A store that failed or did not answer in time (StoreUnavailableError, 503) loses
+                # this sample, not the link.
                 status, slug = status_of(exc)
                 await send({"type": "error", "problem": problem_body(status, str(exc), slug=slug)})
                 continue

@@ -59,6 +59,14 @@ def encode_json(value: Any, what: str) -> str:
         raise ValueError(f"{what} is not storable as strict JSON ({exc}); use plain dicts, lists, str, finite numbers") from None
 
 
+def trip_plan_id(vehicle_id: str, trip: dict[str, Any]) -> int:
+    """The trip's ``plan_id`` (an integer >= 0); ValueError otherwise (both stores order trips by it)."""
+    plan_id = trip.get("plan_id") if isinstance(trip, dict) else None
+    if isinstance(plan_id, bool) or not isinstance(plan_id, int) or plan_id < 0:
+        raise ValueError(f"trip of vehicle {vehicle_id!r} needs an integer plan_id >= 0 (TripStore.next_plan_id), got {plan_id!r}")
+    return plan_id
+
+
 def check_id(value: str, what: str) -> str:
     """``value`` when it is a non-empty string (driver, vehicle or bundle id); ValueError otherwise."""
     if not isinstance(value, str) or not value.strip():
@@ -203,7 +211,15 @@ class TripStore(Protocol):
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None: ...
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> None: ...
+    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
+        """Store ``trip`` unless the stored trip has a higher ``plan_id``; True when stored.
+
+        Plans are made concurrently (two requests, or workers, for one vehicle), and the slower
+        writer may hold the older plan id: comparing and writing in one step keeps the newest plan
+        the vehicle's trip. An equal plan id replaces (a retried write). ValueError when ``trip``
+        has no integer ``plan_id`` >= 0.
+        """
+        ...
 
     async def delete(self, vehicle_id: str) -> bool: ...
 

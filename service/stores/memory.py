@@ -24,6 +24,7 @@ from service.stores.base import (
     UnknownBundleError,
     check_id,
     encode_json,
+    trip_plan_id,
 )
 
 DEFAULT_PUSH_QUEUE_SIZE = 32
@@ -60,18 +61,27 @@ class MemoryTripStore:
 
     def __init__(self) -> None:
         self._trips: dict[str, str] = {}
+        self._trip_plan_ids: dict[str, int] = {}  # plan id of each stored trip, so put need not decode it
         self._plan_ids: dict[str, int] = {}
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None:
         text = self._trips.get(check_id(vehicle_id, "vehicle id"))
         return None if text is None else json.loads(text)
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> None:
+    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
         check_id(vehicle_id, "vehicle id")
-        self._trips[vehicle_id] = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
+        text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
+        plan_id = trip_plan_id(vehicle_id, trip)
+        # No await from the comparison to the write: atomic among the loop's tasks, like the Redis script.
+        if self._trip_plan_ids.get(vehicle_id, -1) > plan_id:
+            return False
+        self._trips[vehicle_id] = text
+        self._trip_plan_ids[vehicle_id] = plan_id
+        return True
 
     async def delete(self, vehicle_id: str) -> bool:
-        return self._trips.pop(check_id(vehicle_id, "vehicle id"), None) is not None
+        self._trip_plan_ids.pop(check_id(vehicle_id, "vehicle id"), None)
+        return self._trips.pop(vehicle_id, None) is not None
 
     async def next_plan_id(self, vehicle_id: str) -> int:
         check_id(vehicle_id, "vehicle id")

@@ -8,9 +8,10 @@ restarted: the first command on a dead pooled connection fails, and the retry op
 Any failure that remains (refused, timed out, a Redis error reply) is raised as
 ``StoreUnavailableError`` with a one-line message.
 
-Layout (names in ``models.keys``): profiles and trips are hashes of JSON strings; plan ids are
-HINCRBY counters; the bundle registry is a few hashes (records, archives, active, previous), a
-sorted set of versions per id and a generation counter. Every registry change is one Lua
+Layout (names in ``models.keys``): profiles and trips are hashes of JSON strings (a trip is
+written by a script that keeps the one with the higher plan id); plan ids are HINCRBY counters;
+the bundle registry is a few hashes (records, archives, active, previous), a sorted set of
+versions per id and a generation counter. Every registry change is one Lua
 script that makes the change, INCRs the generation and PUBLISHes it on the registry channel, so
 a change, its generation and its announcement cannot be separated. Scripts also make each
 change safe to retry: re-running one whose reply was lost finds its own work done.
@@ -60,6 +61,7 @@ from service.stores.base import (
     UnknownBundleError,
     check_id,
     encode_json,
+    trip_plan_id,
 )
 from service.stores.memory import DEFAULT_PUSH_QUEUE_SIZE, LocalFanoutHub, check_poll
 
@@ -165,6 +167,21 @@ class RedisProfileStore:
         return removed > 0
 
 
+# KEYS: trips. ARGV: vehicle id, trip JSON, its plan id. Returns 1 when stored, 0 when the stored
+# trip has a higher plan id. A stored value that is not a trip with a numeric plan id is replaced.
+_PUT_TRIP_LUA = """
+local existing = redis.call('HGET', KEYS[1], ARGV[1])
+if existing then
+  local ok, stored = pcall(cjson.decode, existing)
+  if ok and type(stored) == 'table' and type(stored['plan_id']) == 'number' and stored['plan_id'] > tonumber(ARGV[3]) then
+    return 0
+  end
+end
+redis.call('HSET', KEYS[1], ARGV[1], ARGV[2])
+return 1
+"""
+
+
 class RedisTripStore:
     """Trips in one hash (vehicle id -> JSON) and plan ids in another (HINCRBY, shared by all workers)."""
 
@@ -172,15 +189,19 @@ class RedisTripStore:
         self._backend = backend
         self._key = trips_key(backend.namespace)
         self._plan_ids_key = plan_ids_key(backend.namespace)
+        self._put_script = backend.client.register_script(_PUT_TRIP_LUA)
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None:
         text = await self._backend.call(self._backend.client.hget(self._key, check_id(vehicle_id, "vehicle id")))
         return None if text is None else json.loads(text)
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> None:
+    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
         check_id(vehicle_id, "vehicle id")
         text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
-        await self._backend.call(self._backend.client.hset(self._key, vehicle_id, text))
+        plan_id = trip_plan_id(vehicle_id, trip)
+        # One script: another worker's write cannot land between the comparison and this one.
+        stored = await self._backend.call(self._put_script(keys=[self._key], args=[vehicle_id, text, plan_id]))
+        return stored == 1
 
     async def delete(self, vehicle_id: str) -> bool:
         removed = await self._backend.call(self._backend.client.hdel(self._key, check_id(vehicle_id, "vehicle id")))

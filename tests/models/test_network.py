@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.errors import NetworkError, UnknownJunctionError
+from models.errors import NetworkError, RouteQueryError, UnknownJunctionError
 from models.network import (
     JUNCTION_COMPLEX,
     JUNCTION_SIMPLE,
@@ -158,6 +158,21 @@ def test_default_scenario_has_every_attribute_value(default_scenario_dir: Path) 
     lon, lat = net.xy_to_lonlat(*net.junction_xy[7])
     idx, dist = net.snap_lonlat(float(lon), float(lat))
     assert idx == 7 and dist < 0.01
+
+
+def test_lonlat_the_projection_cannot_place_is_a_route_query_error(default_scenario_dir: Path) -> None:
+    from simulator_bridge.scenario import Scenario
+
+    net = Scenario.load(default_scenario_dir).network
+    # Valid WGS84, but far outside the net's UTM zone: pyproj answers (inf, inf) without raising.
+    assert not np.isfinite(net.lonlat_to_xy(99.0, 0.0)[0])
+    for snap in (net.snap_lonlat, net.lonlat_point_to_xy):
+        with pytest.raises(RouteQueryError, match="too far from this network"):
+            snap(99.0, 0.0)
+        with pytest.raises(RouteQueryError, match="not a valid lon/lat pair"):
+            snap(200.0, 0.0)
+    with pytest.raises(RouteQueryError, match="not finite"):
+        net.snap_xy(math.inf, math.inf)
 
 
 # ---- allowed turns --------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import socket
 import threading
 import time
@@ -21,6 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from fastapi.testclient import TestClient
@@ -311,6 +313,22 @@ def route_body(api: Api, **changes: Any) -> dict[str, Any]:
     return body
 
 
+def start_trip(api: Api, vehicle_id: str, headers: dict[str, str] = UNBOUND) -> dict[str, Any]:
+    response = api.client.post("/v1/routes", json=route_body(api, vehicle_id=vehicle_id), headers=headers)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def wrong_turn(net: RoadNetwork, route: dict[str, Any]) -> str:
+    """An edge leaving the route's second junction that the route does not take, and not a U-turn."""
+    junction = net.junction(route["junctions"][1])
+    for edge in np.flatnonzero(net.edge_from == junction).tolist():
+        edge_id = net.edge_ids[edge]
+        if edge_id not in route["edges"] and net.junction_ids[net.edge_to[edge]] != route["junctions"][0]:
+            return edge_id
+    raise AssertionError("the route's second junction has no side road; pick another route")
+
+
 def jsonl(rows: list[dict[str, Any]]) -> bytes:
     return "\n".join(json.dumps(r) for r in rows).encode()
 
@@ -318,7 +336,17 @@ def jsonl(rows: list[dict[str, Any]]) -> bytes:
 # ---- settings and keys -----------------------------------------------------------------------
 
 
-def test_settings_parse_comma_separated_keys_and_bindings(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture
+def clean_env(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
+    """No service setting from the environment the tests run in (a developer's REDIS_URL or keys)."""
+    for name in list(os.environ):
+        if name.startswith("EDGEROUTE_") or name == "REDIS_URL":
+            monkeypatch.delenv(name)
+    return monkeypatch
+
+
+def test_settings_parse_comma_separated_keys_and_bindings(clean_env: pytest.MonkeyPatch) -> None:
+    monkeypatch = clean_env
     monkeypatch.setenv("EDGEROUTE_VEHICLE_KEYS", f"{ALICE_KEY}=alice, {UNBOUND_KEY}")
     monkeypatch.setenv("EDGEROUTE_OPERATOR_KEYS", OPERATOR_KEY)
     monkeypatch.setenv("REDIS_URL", "")
@@ -328,14 +356,28 @@ def test_settings_parse_comma_separated_keys_and_bindings(monkeypatch: pytest.Mo
     assert settings.embedded and settings.keys_configured
 
 
-def test_settings_refuse_short_keys_and_keys_in_both_roles() -> None:
+def test_each_tuning_default_has_one_value_for_the_service_and_the_modules() -> None:
+    import inspect
+
+    from service import planner, replan
+
+    fields = Settings.model_fields
+    threshold, margin = fields["similarity_threshold"].default, fields["replan_eta_margin"].default
+    assert planner.DEFAULT_SIMILARITY_THRESHOLD == threshold
+    for method in (planner.ModelSet.select, planner.Planner.plan, planner.Planner.plan_from_edge):
+        assert inspect.signature(method).parameters["threshold"].default == threshold, method.__qualname__
+    assert replan.DEFAULT_ETA_MARGIN == margin
+    assert inspect.signature(replan.eta_degraded).parameters["margin"].default == margin
+
+
+def test_settings_refuse_short_keys_and_keys_in_both_roles(clean_env: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="too short"):
         Settings(operator_api_keys=frozenset({"short"}))
     with pytest.raises(ValueError, match="both"):
         Settings(operator_api_keys=frozenset({OPERATOR_KEY}), vehicle_api_keys={OPERATOR_KEY: ""})
 
 
-def test_key_ring_identifies_each_key_and_nothing_else() -> None:
+def test_key_ring_identifies_each_key_and_nothing_else(clean_env: pytest.MonkeyPatch) -> None:
     ring = KeyRing(Settings(vehicle_api_keys={ALICE_KEY: "alice", UNBOUND_KEY: ""}, operator_api_keys=frozenset({OPERATOR_KEY})))
     alice, unbound, operator = ring.identify(ALICE_KEY), ring.identify(UNBOUND_KEY), ring.identify(OPERATOR_KEY)
     assert alice is not None and alice.role == "vehicle" and alice.driver_id == "alice"
@@ -344,4 +386,4 @@ def test_key_ring_identifies_each_key_and_nothing_else() -> None:
     assert operator is not None and operator.is_operator and operator.may_access_driver("anyone")
     assert ring.identify(OPERATOR_KEY + "x") is None and ring.identify("") is None
     assert not ring.open_on_loopback  # keys configured: no anonymous access anywhere
-    assert KeyRing(Settings()).open_on_loopback
+    assert KeyRing(Settings(redis_url=None)).open_on_loopback  # no key in the (cleaned) environment either

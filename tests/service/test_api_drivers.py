@@ -124,3 +124,61 @@ def test_large_jsonl_upload_answers_with_a_job(api: Api) -> None:
     assert api.client.get("/v1/drivers/alice/preferences", headers=ALICE).json()["derived"]["records"] == len(rows)
     assert_problem(api.client.get(response.headers["location"], headers=UNBOUND), 403)
     assert_problem(api.client.get("/v1/jobs/" + "0" * 32, headers=ALICE), 404)
+
+
+def test_a_job_that_cannot_be_recorded_leaves_no_upload_behind(api: Api, monkeypatch: Any, tmp_path: Any) -> None:
+    import tempfile
+
+    from service.stores.base import StoreUnavailableError
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the upload is spooled
+    profiles = api.resources.stores.profiles
+
+    async def down(*args: Any, **kwargs: Any) -> None:
+        raise StoreUnavailableError("redis is down")
+
+    monkeypatch.setattr(profiles, "put", down)
+    payload = jsonl(history_rows(api, trips=40))
+    assert len(payload) > api.resources.settings.async_upload_bytes  # a background job
+    problem = assert_problem(api.client.post("/v1/drivers/alice/trajectories", content=payload, headers={**ALICE, "content-type": "application/x-ndjson"}), 503)
+    assert problem["type"] == "/problems/store-unavailable"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: Api, monkeypatch: Any, tmp_path: Any) -> None:
+    import threading
+
+    import service.routers.drivers as drivers
+
+    runner = api.resources.jobs
+    portal = api.client.portal  # type: ignore[union-attr]
+    release = threading.Event()
+
+    def slow_profile(path: Any, network: Any) -> Any:
+        release.wait(30)
+        raise AssertionError("the job should have been cancelled")
+
+    monkeypatch.setattr(drivers, "_profile", slow_profile)
+    never_started, running = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    for path in (never_started, running):
+        path.write_bytes(b"{}\n")
+    try:
+        busy = portal.call(runner.submit, "alice", running)
+        deadline = time.monotonic() + 10
+        while portal.call(runner.get, busy["job_id"])["status"] != "running":
+            assert time.monotonic() < deadline, "the job did not start"
+            time.sleep(0.02)
+
+        async def submit_and_close() -> dict[str, Any]:
+            # No await between the two: the second job's task is cancelled before its first step.
+            job = await runner.submit("alice", never_started)
+            await runner.close()
+            return job
+
+        fresh = portal.call(submit_and_close)
+    finally:
+        release.set()
+    for job in (busy, fresh):
+        record = portal.call(runner.get, job["job_id"])
+        assert record["status"] == "failed" and "shut down" in record["error"], record
+    assert not never_started.exists() and not running.exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -19,8 +20,19 @@ from test_api_common import (  # noqa: F401  (fixtures)
     network,
     route_body,
     shipped_dir,
+    start_trip,
     store,
+    wrong_turn,
 )
+
+
+def metric_sample(text: str, name: str, **labels: str) -> float:
+    """The value of the one sample of ``name`` with these labels (besides ``worker``) in a /metrics body."""
+    wanted = "".join(f',{k}="{v}"' for k, v in labels.items())
+    pattern = re.compile(rf'^{re.escape(name)}\{{worker="\d+"{re.escape(wanted)}\}} (\S+)$', re.MULTILINE)
+    values = pattern.findall(text)
+    assert len(values) == 1, f"{len(values)} samples of {name}{labels} in:\n{text}"
+    return float(values[0])
 
 
 def test_missing_key_is_401_and_wrong_role_is_403(api: Api) -> None:
@@ -55,6 +67,9 @@ def test_unexpected_errors_are_a_generic_500_without_traceback(api: Api, monkeyp
     monkeypatch.setattr(api.resources.planner, "plan", broken)
     problem = assert_problem(api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR), 500)
     assert "secret" not in problem["detail"]
+    assert_problem(api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR), 500)
+    # Counted like every other answer, although Starlette sends it outside the app's middleware.
+    assert metric_sample(api.client.get("/metrics").text, "edgeroute_http_requests_total", status="500") == 2
 
 
 def test_bodies_over_the_limit_are_413_with_length_and_chunked(api: Api) -> None:
@@ -102,14 +117,23 @@ def test_readyz_needs_fresh_state_and_a_model(api_factory: Any) -> None:
 
 def test_metrics_name_every_family(api: Api) -> None:
     api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR)
+    first = start_trip(api, "car-metrics")
+    wrong = {"edge": wrong_turn(api.network, first["route"]), "speed": 9.0, "timestamp": 1.0}
+    assert api.client.post("/v1/vehicles/car-metrics/telemetry", json=wrong, headers=UNBOUND).json()["reason"] == "deviation"
     response = api.client.get("/metrics")
     assert response.status_code == 200 and response.headers["content-type"].startswith("text/plain")
     text = response.text
-    for name in ("edgeroute_route_latency_seconds_bucket", "edgeroute_route_latency_seconds_count", "edgeroute_model_selections_total",
-                 "edgeroute_replans_total", "edgeroute_state_age_seconds", "edgeroute_state_stale", "edgeroute_http_requests_total"):  # fmt: skip
-        assert f"# TYPE {name.removesuffix('_bucket').removesuffix('_count')}" in text and name in text
-    count_line = next(line for line in text.splitlines() if line.startswith("edgeroute_route_latency_seconds_count"))
-    assert int(count_line.split()[-1]) == 1
+    for family in ("edgeroute_route_latency_seconds", "edgeroute_model_selections_total", "edgeroute_replans_total",
+                   "edgeroute_state_age_seconds", "edgeroute_state_stale", "edgeroute_http_requests_total"):  # fmt: skip
+        assert f"# TYPE {family} " in text, family
+    # Samples with their values, not the names alone (which the HELP and TYPE lines carry anyway).
+    assert metric_sample(text, "edgeroute_route_latency_seconds_count") == 2
+    assert metric_sample(text, "edgeroute_route_latency_seconds_bucket", le="+Inf") == 2
+    assert metric_sample(text, "edgeroute_model_selections_total", model="generic@1") == 3  # two routes and the re-plan
+    assert metric_sample(text, "edgeroute_replans_total", reason="deviation") == 1
+    assert metric_sample(text, "edgeroute_http_requests_total", status="200") == 3  # this scrape is counted once it is sent
+    assert metric_sample(text, "edgeroute_state_stale") == 0
+    assert 0 <= metric_sample(text, "edgeroute_state_age_seconds") < api.resources.settings.stale_after_s
 
 
 def test_openapi_documents_every_route(api: Api) -> None:

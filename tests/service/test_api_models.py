@@ -88,7 +88,7 @@ def test_malicious_and_corrupt_bundles_are_refused_and_change_nothing(api: Api, 
         "pickle weights": (pickle_weights(bundles.generic_v2), "pickle"),
         "extra pickle member": (extra.getvalue(), "unexpected members"),
         "not a zip": (b"PK\x03\x04 definitely not a zip archive", "zip"),
-        "truncated zip": (truncated, ""),
+        "truncated zip": (truncated, "bundle is not a zip archive"),  # the central directory is at the end
         "wrong network": (bundles.other_network, "network"),
         "bad manifest": (replace_member(bundles.generic_v2, "manifest.json", b'{"format_version": 1}'), "manifest"),
     }
@@ -112,6 +112,36 @@ def test_an_activation_that_cannot_serve_leaves_the_old_model(api: Api, bundles:
     assert "more than one generic" in problem["detail"]
     assert serving(api) == ["generic@1"]
     assert api.client.get("/v1/models/generic-b", headers=OPERATOR).json()["active_version"] is None
+
+
+def test_an_upload_whose_activation_fails_is_not_kept(api: Api, bundles: Any, tmp_path: Any) -> None:
+    from test_api_common import bundle_bytes
+
+    other_generic = bundle_bytes(api.network.fingerprint, bundle_id="generic-b", seed=5, tmp=tmp_path)
+    problem = assert_problem(api.client.post("/v1/models?activate=true", content=other_generic, headers=OPERATOR), 422)
+    assert "more than one generic" in problem["detail"]
+    assert serving(api) == ["generic@1"]
+    # Refused, so not stored: the bundle is gone and the same upload is accepted again (no 409).
+    assert_problem(api.client.get("/v1/models/generic-b", headers=OPERATOR), 404)
+    assert [m["ref"] for m in api.client.get("/v1/models", headers=OPERATOR).json()] == ["generic@1"]
+    retry = api.client.post("/v1/models", content=other_generic, headers=OPERATOR)
+    assert retry.status_code == 201, retry.text
+
+
+def test_an_upload_activated_in_the_registry_is_kept_when_only_the_refresh_fails(api: Api, bundles: Any, monkeypatch: Any) -> None:
+    from service.stores.base import StoreUnavailableError
+
+    watcher = api.resources.watcher
+    real_refresh = watcher.refresh
+
+    async def refresh_fails() -> None:
+        raise StoreUnavailableError("redis went away after the swap")
+
+    monkeypatch.setattr(watcher, "refresh", refresh_fails)
+    assert_problem(api.client.post("/v1/models?activate=true", content=bundles.preference_a, headers=OPERATOR), 503)
+    monkeypatch.setattr(watcher, "refresh", real_refresh)
+    # The swap went through, so other workers serve it: deleting it would leave dpm-a with nothing active.
+    assert api.client.get("/v1/models/dpm-a", headers=OPERATOR).json()["active_version"] == 1
 
 
 def test_models_need_an_operator_key(api: Api, bundles: Any) -> None:

@@ -132,6 +132,10 @@ def test_route_errors_are_problems(api: Api) -> None:
         assert problem["errors"]
     nan_body = b'{"source": {"x": NaN, "y": 1.0}, "destination": "' + junctions[0].encode() + b'"}'
     assert_problem(api.client.post("/v1/routes", content=nan_body, headers={**UNBOUND, "content-type": "application/json"}), 422)
+    # A valid lon/lat that the net's UTM zone cannot place (pyproj gives inf): a clear 422, not a 500.
+    for side in ("source", "destination"):
+        problem = assert_problem(api.client.post("/v1/routes", json={**route_body(api), side: {"lon": 99.0, "lat": 0.0}}, headers=UNBOUND), 422)
+        assert problem["type"] == "/problems/bad-route-query" and "too far from this network" in problem["detail"]
 
 
 def test_no_active_model_is_503_and_not_ready(api_factory: Any, tmp_path: Any) -> None:
@@ -158,3 +162,32 @@ def test_store_outage_still_answers_with_the_generic_model(api: Api, monkeypatch
     assert body["model"]["id"] == "generic" and body["snapshot"]["stale"] is True
     assert body["trip"] == {"vehicle_id": "car-3", "plan_id": 0, "registered": False}
     assert any("profile" in d for d in body["degraded"]) and any("trip" in d for d in body["degraded"])
+
+
+def test_a_hanging_store_still_answers_with_the_generic_model(api: Api, monkeypatch: Any) -> None:
+    import asyncio
+
+    async def hang(*args: Any, **kwargs: Any) -> None:
+        await asyncio.Event().wait()  # a Redis that never answers: only the service's bound ends the wait
+
+    stores = api.resources.stores
+    monkeypatch.setattr(stores.profiles, "get", hang)
+    monkeypatch.setattr(stores.trips, "next_plan_id", hang)
+    answer = api.client.post("/v1/routes", json=route_body(api, driver_id="alice", vehicle_id="car-4"), headers=OPERATOR)
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert body["model"]["id"] == "generic" and body["trip"] == {"vehicle_id": "car-4", "plan_id": 0, "registered": False}
+    assert any("profile unavailable (StoreUnavailableError)" in d for d in body["degraded"])
+    assert any("trip not registered" in d for d in body["degraded"])
+
+
+def test_a_route_planned_with_an_older_plan_id_does_not_replace_the_newer_trip(api: Api) -> None:
+    # Another request (or worker) stored plan 100 while this one held an older id: that one stays.
+    newer = {"vehicle_id": "car-5", "plan_id": 100, "edges": [], "reason": "initial"}
+    assert api.client.portal.call(api.resources.stores.trips.put, "car-5", newer) is True  # type: ignore[union-attr]
+    answer = api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-5"), headers=UNBOUND)
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert body["trip"] == {"vehicle_id": "car-5", "plan_id": 1, "registered": False}
+    assert any("a newer plan than 1" in d for d in body["degraded"])
+    assert api.client.get("/v1/vehicles/car-5/trip", headers=UNBOUND).json()["plan_id"] == 100

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import threading
 import time
@@ -11,7 +12,6 @@ import httpx
 import numpy as np
 
 from models.behaviour import EstimatorConfig
-from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
@@ -32,24 +32,10 @@ from test_api_common import (  # noqa: F401  (fixtures)
     network,
     route_body,
     shipped_dir,
+    start_trip,
     store,
+    wrong_turn,
 )
-
-
-def start_trip(api: Api, vehicle_id: str, headers: dict[str, str] = UNBOUND) -> dict[str, Any]:
-    response = api.client.post("/v1/routes", json=route_body(api, vehicle_id=vehicle_id), headers=headers)
-    assert response.status_code == 200, response.text
-    return response.json()
-
-
-def wrong_turn(net: RoadNetwork, route: dict[str, Any]) -> str:
-    """An edge leaving the route's second junction that the route does not take, and not a U-turn."""
-    junction = net.junction(route["junctions"][1])
-    for edge in np.flatnonzero(net.edge_from == junction).tolist():
-        edge_id = net.edge_ids[edge]
-        if edge_id not in route["edges"] and net.junction_ids[net.edge_to[edge]] != route["junctions"][0]:
-            return edge_id
-    raise AssertionError("the route's second junction has no side road; pick another route")
 
 
 def test_telemetry_on_route_does_nothing_and_off_route_replans_with_deviation(api: Api) -> None:
@@ -85,9 +71,85 @@ def test_telemetry_by_position_is_located_on_the_route(api: Api) -> None:
     assert response.json()["edge"] == route["edges"][1] and response.json()["on_route"] is True
     far = {"position": {"x": 1e6, "y": 1e6}, "speed": 5.0}
     assert_problem(api.client.post("/v1/vehicles/car-8/telemetry", json=far, headers=UNBOUND), 422)
+    # A valid lon/lat that the net's projection cannot place (pyproj gives inf): 422, not a 500.
+    unplaceable = {"position": {"lon": 99.0, "lat": 0.0}, "speed": 5.0}
+    problem = assert_problem(api.client.post("/v1/vehicles/car-8/telemetry", json=unplaceable, headers=UNBOUND), 422)
+    assert problem["type"] == "/problems/off-network" and "too far from this network" in problem["detail"]
     assert_problem(api.client.post("/v1/vehicles/car-8/telemetry", json={"speed": 1.0}, headers=UNBOUND), 422)
     assert_problem(api.client.post("/v1/vehicles/car-8/telemetry", json={"edge": "nope", "speed": 1.0}, headers=UNBOUND), 422)
     assert_problem(api.client.post("/v1/vehicles/no-trip/telemetry", json={"edge": route["edges"][0]}, headers=UNBOUND), 404)
+
+
+def test_vehicle_state_is_dropped_on_arrival_and_capped_least_recently_used_first(api: Api, monkeypatch: Any) -> None:
+    import service.routers.vehicles as vehicles
+
+    runtime = api.resources.vehicles
+    trips = {v: start_trip(api, v)["route"] for v in ("car-a", "car-b", "car-c", "car-d")}
+
+    def report(vehicle: str, edge: str) -> dict[str, Any]:
+        response = api.client.post(f"/v1/vehicles/{vehicle}/telemetry", json={"edge": edge, "speed": 8.0}, headers=UNBOUND)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    assert report("car-a", trips["car-a"]["edges"][0])["arrived"] is False
+    assert runtime.tracked == ["car-a"]
+    assert report("car-a", trips["car-a"]["edges"][-1])["arrived"] is True
+    assert runtime.tracked == [] and runtime.locked == []  # the trip is over: nothing kept
+
+    monkeypatch.setattr(vehicles, "MAX_VEHICLE_STATES", 2)
+    for vehicle in ("car-b", "car-c"):
+        report(vehicle, trips[vehicle]["edges"][0])
+    report("car-b", trips["car-b"]["edges"][0])  # car-b is now the more recently heard from
+    report("car-d", trips["car-d"]["edges"][0])
+    assert runtime.tracked == ["car-b", "car-d"]  # car-c, the least recently used, made room
+    assert runtime.locked == []
+
+
+def test_vehicle_locks_serialise_samples_and_leave_nothing_behind(api: Api) -> None:
+    runtime = api.resources.vehicles
+
+    async def three_at_once() -> tuple[list[tuple[str, int]], list[str]]:
+        order: list[tuple[str, int]] = []
+
+        async def sample(n: int) -> None:
+            async with runtime._lock("car-l"):
+                order.append(("in", n))
+                await asyncio.sleep(0.01)
+                order.append(("out", n))
+
+        await asyncio.gather(*(sample(n) for n in range(3)))
+        return order, runtime.locked
+
+    order, left = api.client.portal.call(three_at_once)  # type: ignore[union-attr]
+    assert [kind for kind, _ in order] == ["in", "out"] * 3  # one at a time
+    assert all(order[i][1] == order[i + 1][1] for i in range(0, 6, 2))
+    assert left == []
+
+
+def test_a_replan_superseded_by_a_newer_plan_is_neither_stored_nor_pushed(api: Api, monkeypatch: Any) -> None:
+    first = start_trip(api, "car-race")
+    trips = api.resources.stores.trips
+    real_put = trips.put
+    newer = {**api.client.get("/v1/vehicles/car-race/trip", headers=UNBOUND).json(), "plan_id": 99, "reason": "initial"}
+
+    async def newer_plan_lands_first(vehicle_id: str, trip: dict[str, Any]) -> bool:
+        # Another worker's plan for the vehicle is stored between this re-plan's id and its write.
+        await real_put(vehicle_id, newer)
+        return await real_put(vehicle_id, trip)
+
+    pushed: list[dict[str, Any]] = []
+
+    async def record_push(vehicle_id: str, message: dict[str, Any]) -> None:
+        pushed.append(message)
+
+    monkeypatch.setattr(trips, "put", newer_plan_lands_first)
+    monkeypatch.setattr(api.resources.stores.push, "publish", record_push)
+    wrong = {"edge": wrong_turn(api.network, first["route"]), "speed": 9.0, "timestamp": 2.0}
+    body = api.client.post("/v1/vehicles/car-race/telemetry", json=wrong, headers=UNBOUND).json()
+    assert body["on_route"] is False and body["replanned"] is False and body["plan"] is None
+    assert pushed == []
+    assert api.client.get("/v1/vehicles/car-race/trip", headers=UNBOUND).json()["plan_id"] == 99
+    assert 'reason="deviation"' not in api.client.get("/metrics").text
 
 
 def test_websocket_carries_telemetry_up_and_the_deviation_plan_down(api: Api) -> None:
@@ -189,6 +251,32 @@ def test_sse_delivers_the_deviation_plan(default_scenario_dir_settings: Any) -> 
             assert resources.stores.push.subscriber_count("car-sse") == 0  # the closed stream freed its subscription
 
 
+def test_an_sse_response_that_is_never_sent_holds_no_subscription(api: Api) -> None:
+    from service.deps import Principal
+    from service.routers.vehicles import vehicle_events
+
+    push, runtime = api.resources.stores.push, api.resources.vehicles
+
+    async def open_and_drop() -> tuple[int, bool]:
+        # What Starlette does when the client is gone before the response starts: the handler
+        # returned, its body iterator is never iterated.
+        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources)  # type: ignore[arg-type]
+        del response
+        return push.subscriber_count("car-gone"), "car-gone" in runtime.streaming
+
+    assert api.client.portal.call(open_and_drop) == (0, False)  # type: ignore[union-attr]
+
+    async def read_first_chunk_then_close() -> tuple[tuple[int, bool], tuple[int, bool]]:
+        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources)  # type: ignore[arg-type]
+        body = response.body_iterator
+        assert "connected" in await anext(body)  # type: ignore[call-overload]
+        while_open = push.subscriber_count("car-gone"), "car-gone" in runtime.streaming
+        await body.aclose()  # type: ignore[attr-defined]
+        return while_open, (push.subscriber_count("car-gone"), "car-gone" in runtime.streaming)
+
+    assert api.client.portal.call(read_first_chunk_then_close) == ((1, True), (0, False))  # type: ignore[union-attr]
+
+
 def test_websocket_answers_a_store_timeout_with_an_error_and_stays_open(api: Api, monkeypatch: Any) -> None:
     first = start_trip(api, "car-slow")
     trips = api.resources.stores.trips
@@ -214,6 +302,27 @@ def test_websocket_answers_a_store_timeout_with_an_error_and_stays_open(api: Api
         ack = ws.receive_json()
         assert ack["type"] == "telemetry" and ack["on_route"] is True
     assert calls["n"] == 2
+
+
+def test_a_hanging_trip_store_answers_503_on_telemetry_and_trip(api: Api, monkeypatch: Any) -> None:
+    first = start_trip(api, "car-hang")
+    trips = api.resources.stores.trips
+
+    async def hang(*args: Any, **kwargs: Any) -> Any:
+        await asyncio.Event().wait()  # a Redis that never answers: only the service's bound ends the wait
+
+    sample = {"edge": first["route"]["edges"][0], "speed": 8.0, "timestamp": 1.0}
+    # A re-plan whose plan id never comes back: the trip read worked, the write path hangs.
+    monkeypatch.setattr(trips, "next_plan_id", hang)
+    wrong = {**sample, "edge": wrong_turn(api.network, first["route"]), "timestamp": 2.0}
+    replanning = api.client.post("/v1/vehicles/car-hang/telemetry", json=wrong, headers=UNBOUND)
+    monkeypatch.setattr(trips, "get", hang)
+    telemetry = api.client.post("/v1/vehicles/car-hang/telemetry", json=sample, headers=UNBOUND)
+    trip = api.client.get("/v1/vehicles/car-hang/trip", headers=UNBOUND)
+    for response in (replanning, telemetry, trip):
+        problem = assert_problem(response, 503)
+        assert problem["type"] == "/problems/store-unavailable" and "did not answer within 1 s" in problem["detail"], problem
+        assert response.headers["retry-after"] == "1"
 
 
 # ---- behaviour trigger ----------------------------------------------------------------------

@@ -15,7 +15,7 @@ from typing import Any
 
 import pytest
 
-from models.keys import push_channel, push_channel_pattern, vehicle_of_push_channel
+from models.keys import profile_job_field, push_channel, push_channel_pattern, vehicle_of_push_channel
 from service.stores import Stores, open_stores
 from service.stores.base import (
     BundleConflictError,
@@ -25,11 +25,18 @@ from service.stores.base import (
     SubscriptionDroppedError,
     UnknownBundleError,
 )
+from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port
 
 pytestmark = pytest.mark.anyio
 
 TIMEOUT_S = 0.5
+#: A bound far above what the behaviour under test takes (milliseconds) and far below the wait a
+#: regression would cause (a poll period or a socket timeout set to an hour or half a minute), so no
+#: test depends on how fast a loaded machine schedules it.
+GENEROUS_S = 5.0
+#: A poll period no test outlasts: a watch using it can only learn of a change from an announcement.
+NEVER_S = 3600.0
 OpenStores = Callable[..., Awaitable[Stores]]
 
 
@@ -133,6 +140,39 @@ async def test_trip_round_trip_and_plan_ids_outlive_trips(stores: Stores) -> Non
     assert await stores.trips.delete("veh-1") is False
     assert await stores.trips.get("veh-1") is None
     assert await stores.trips.next_plan_id("veh-1") == 4
+
+
+async def test_a_trip_is_never_replaced_by_an_older_plan(stores: Stores) -> None:
+    trips = stores.trips
+    newer = {"plan_id": 5, "edges": ["e2"]}
+    assert await trips.put("veh-1", newer) is True
+    assert await trips.put("veh-1", {"plan_id": 4, "edges": ["e1"]}) is False  # the slower writer's older plan
+    assert await trips.get("veh-1") == newer
+    again = {"plan_id": 5, "edges": ["e2"], "retried": True}
+    assert await trips.put("veh-1", again) is True  # the same plan id: a retried write replaces
+    assert await trips.put("veh-1", {"plan_id": 6, "edges": ["e3"]}) is True
+    assert (await trips.get("veh-1"))["plan_id"] == 6
+    for bad in ({"edges": ["e1"]}, {"plan_id": True}, {"plan_id": "7"}, {"plan_id": 7.5}, {"plan_id": -1}):
+        with pytest.raises(ValueError, match="trip of vehicle 'veh-1' needs an integer plan_id"):
+            await trips.put("veh-1", bad)
+    assert (await trips.get("veh-1"))["plan_id"] == 6
+    # A deleted trip is no reference any more: the vehicle's next trip may carry any id.
+    assert await trips.delete("veh-1") is True
+    assert await trips.put("veh-1", {"plan_id": 1, "edges": ["e1"]}) is True
+
+
+async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: OpenStores) -> None:
+    # Two workers of one node (on Redis; two handles on the one memory store otherwise).
+    worker_a = await open_test_stores()
+    worker_b = worker_a if worker_a.backend == "memory" else await open_test_stores()
+    order = [3, 9, 1, 7, 5, 8, 2, 6, 4]
+    outcomes = await asyncio.gather(*(
+        (worker_a if n % 2 else worker_b).trips.put("veh-1", {"plan_id": n, "edges": [f"e{n}"]}) for n in order
+    ))
+    # Whatever order the writes reached the store in, the highest plan is the trip, and was stored.
+    assert (await worker_a.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
+    assert (await worker_b.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
+    assert outcomes[order.index(9)] is True
 
 
 # ---- bundle registry ----------------------------------------------------------------------------
@@ -243,11 +283,12 @@ async def test_delete_active_version_deactivates_it(stores: Stores) -> None:
     assert await registry.activate("dpm", 1) is None
 
 
-async def test_generation_grows_on_each_change_and_a_watcher_sees_it_within_1s(stores: Stores) -> None:
+async def test_generation_grows_on_each_change_and_its_announcement_wakes_a_waiting_watcher(stores: Stores) -> None:
     registry = stores.registry
-    watch = registry.watch(poll_s=0.5)
+    # Polling once an hour, the watch can only see a change within the test through its announcement.
+    watch = registry.watch(poll_s=NEVER_S)
     try:
-        assert await asyncio.wait_for(anext(watch), 1.0) == 0
+        assert await asyncio.wait_for(anext(watch), GENEROUS_S) == 0
         changes: list[Callable[[], Awaitable[object]]] = [
             lambda: add_bundle(registry, "dpm", 1),
             lambda: add_bundle(registry, "dpm", 2),
@@ -262,10 +303,7 @@ async def test_generation_grows_on_each_change_and_a_watcher_sees_it_within_1s(s
             await asyncio.sleep(0.1)  # the watcher is now blocked, waiting for news
             assert not waiting.done()
             await change()
-            started = time.monotonic()
-            assert await asyncio.wait_for(waiting, 1.0) == expected
-            # Well inside the rest of the poll period (0.4 s): the announcement woke the watcher.
-            assert time.monotonic() - started < 0.25
+            assert await asyncio.wait_for(waiting, GENEROUS_S) == expected
             assert await registry.generation() == expected
     finally:
         await watch.aclose()
@@ -304,13 +342,15 @@ async def test_slow_consumer_is_dropped_without_blocking_the_publisher(open_test
     push = stores.push
     prompt = push.subscribe("veh-1")
     stuck = push.subscribe("veh-1")
-    prompt_reader = asyncio.create_task(receive(prompt, 12, timeout=3.0))
+    prompt_reader = asyncio.create_task(receive(prompt, 12, timeout=GENEROUS_S))
 
-    started = time.monotonic()
-    for plan_id in range(1, 13):
-        await push.publish("veh-1", {"plan_id": plan_id})
-        await asyncio.sleep(0.005)  # a real publisher does I/O between plans; the prompt reader keeps up
-    assert time.monotonic() - started < 1.0
+    async def publish_all() -> None:
+        for plan_id in range(1, 13):
+            await push.publish("veh-1", {"plan_id": plan_id})
+            await asyncio.sleep(0.005)  # a real publisher does I/O between plans; the prompt reader keeps up
+
+    # The stuck subscriber never reads: a publisher that waited for it would never finish.
+    await asyncio.wait_for(publish_all(), GENEROUS_S)
 
     assert [message["plan_id"] for message in await prompt_reader] == list(range(1, 13))
     assert push.dropped_total == 1
@@ -398,6 +438,13 @@ def test_push_channel_names_round_trip_and_patterns_escape_globs() -> None:
     assert push_channel_pattern("a*b") == "edgeroute:a\\*b:push:*"
     with pytest.raises(ValueError, match="not a push channel of namespace 'other'"):
         vehicle_of_push_channel(channel, "other")
+
+
+def test_job_fields_of_the_profile_hash_cannot_collide_with_drivers() -> None:
+    assert profile_job_field("0123abcd") == "job:0123abcd"
+    for bad in ("", "a:b", "a b"):
+        with pytest.raises(ValueError, match="job id"):
+            profile_job_field(bad)
 
 
 @pytest.mark.redis
@@ -488,61 +535,73 @@ async def test_frozen_redis_times_out_in_bounded_time_then_recovers(persistent_r
         assert persistent_redis.process is not None
         # SIGSTOP keeps the TCP connection open but nothing answers: only timeouts end the wait.
         persistent_redis.process.send_signal(signal.SIGSTOP)
+        # service.stores.redis.connect documents its worst case: (RETRIES + 1) attempts of up to
+        # two timeouts each, plus the backoff pauses. Only an unbounded wait outlasts three times that.
+        worst_s = (RETRIES + 1) * 2 * TIMEOUT_S + RETRIES * BACKOFF_CAP_S
         try:
             started = time.monotonic()
             with pytest.raises(StoreUnavailableError, match="is unavailable"):
-                await stores.profiles.get("driver-1")
+                await asyncio.wait_for(stores.profiles.get("driver-1"), 3 * worst_s)
             elapsed = time.monotonic() - started
         finally:
             persistent_redis.process.send_signal(signal.SIGCONT)
-        # (RETRIES + 1) attempts of one TIMEOUT_S each, plus backoff pauses.
-        assert TIMEOUT_S <= elapsed < 3.0
+        assert elapsed >= TIMEOUT_S  # it did wait on the frozen server (not refused at once)
         assert await stores.profiles.get("driver-1") == {"explicit": True}
         await stores.ping()
 
 
-async def _run_watch(registry: BundleRegistry, seen: list[int]) -> None:
+async def _run_watch(registry: BundleRegistry, seen: list[int], poll_s: float = NEVER_S) -> None:
     # The way the app's registry watcher consumes it: a background task iterating until cancelled.
-    async for generation in registry.watch(poll_s=0.2):
+    # By default it polls once an hour, so a cancellation that waited for the poll would hang.
+    async for generation in registry.watch(poll_s=poll_s):
         seen.append(generation)
 
 
-async def _cancel_within(task: asyncio.Task[None], bound_s: float) -> float:
-    started = time.monotonic()
+async def _until_reported(seen: list[int]) -> None:
+    """Wait (up to GENEROUS_S) for the watch to report the current generation: it then waits for news."""
+    async with asyncio.timeout(GENEROUS_S):
+        while not seen:
+            await asyncio.sleep(0.01)
+
+
+async def _cancel_within(task: asyncio.Task[None], bound_s: float = GENEROUS_S) -> None:
+    """Cancel ``task``; fail unless it ends, cancelled, within ``bound_s`` (far below what waiting would take)."""
     task.cancel()
     done, _ = await asyncio.wait([task], timeout=bound_s)
-    elapsed = time.monotonic() - started
     if not done:
         # Leave nothing running behind the failure; the task ends once the server answers again.
         pytest.fail(f"the watch task was still running {bound_s} s after its cancellation")
     assert task.cancelled()
-    return elapsed
 
 
 async def test_a_cancelled_watch_task_ends_promptly(stores: Stores) -> None:
     seen: list[int] = []
     task = asyncio.create_task(_run_watch(stores.registry, seen))
-    await asyncio.sleep(0.3)  # past the first generation, blocked waiting for news
+    await _until_reported(seen)
+    await asyncio.sleep(0.1)  # blocked waiting for news
     assert seen == [0]
-    assert await _cancel_within(task, 0.5) < 0.5
+    await _cancel_within(task)
 
 
 @pytest.mark.redis
 async def test_a_cancelled_watch_task_ends_promptly_while_redis_is_frozen(persistent_redis: PersistentRedis) -> None:
-    async with await open_stores(persistent_redis.url, namespace="frozen-watch", timeout_s=TIMEOUT_S) as stores:
+    # Socket timeouts of half a minute: a cancellation that waited for the frozen server to answer
+    # (or for a read to time out) would take far longer than the bound it is given.
+    frozen_timeout_s = 6 * GENEROUS_S
+    async with await open_stores(persistent_redis.url, namespace="frozen-watch", timeout_s=frozen_timeout_s) as stores:
         assert persistent_redis.process is not None
-        for wait_s in (0.1, 0.45, 0.9):  # in get_message, past the poll, inside the timed-out reads
+        # Polling every 0.2 s: in get_message, then in the read of the generation that the frozen
+        # server never answers (just sent, and long waiting).
+        for wait_s in (0.1, 0.45, 0.9):
             seen: list[int] = []
-            task = asyncio.create_task(_run_watch(stores.registry, seen))
-            await asyncio.sleep(0.3)
-            assert seen, "the watch did not report the current generation"
+            task = asyncio.create_task(_run_watch(stores.registry, seen, poll_s=0.2))
+            await _until_reported(seen)  # from here on it polls
             persistent_redis.process.send_signal(signal.SIGSTOP)
             try:
                 await asyncio.sleep(wait_s)
-                elapsed = await _cancel_within(task, 0.5)
+                await _cancel_within(task)
             finally:
                 persistent_redis.process.send_signal(signal.SIGCONT)
-            assert elapsed < 0.5
         # The stores still work once the server runs again.
         assert await stores.registry.generation() == 0
 
@@ -566,10 +625,10 @@ async def test_a_cancelled_watch_does_not_wait_for_a_pubsub_close_that_blocks(
     async with await open_stores(redis_url, namespace=fresh_namespace(), timeout_s=TIMEOUT_S) as stores:
         seen: list[int] = []
         task = asyncio.create_task(_run_watch(stores.registry, seen))
-        await asyncio.sleep(0.3)
+        await _until_reported(seen)
         assert seen == [0]
         try:
-            assert await _cancel_within(task, 0.5) < 0.5
+            await _cancel_within(task)  # the blocked close is never released before the bound
         finally:
             released.set()  # the close left behind finishes now, before the stores close
             await asyncio.sleep(0.05)
