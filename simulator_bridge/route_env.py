@@ -36,7 +36,14 @@ import numpy as np
 
 from models.dqn import RouteObservation
 from models.errors import UnreachableError
-from models.features import FeatureBuilder, candidate_features, candidate_masks
+from models.features import (
+    CANDIDATE_FEATURE_NAMES,
+    EDGE_FEATURE_NAMES,
+    NODE_FEATURE_NAMES,
+    FeatureBuilder,
+    candidate_features,
+    candidate_masks,
+)
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector
 from models.rewards import RewardBreakdown, RewardWeights, candidate_rewards, route_reward_from_snapshot
@@ -90,6 +97,50 @@ class EpisodeLog:
     routed: list[dict[str, Any]] = field(default_factory=list)
 
 
+class RouteObservationSpace(gym.spaces.Space[RouteObservation]):
+    """The observations of one network's RouteEnv: graph tensors of fixed shapes and K candidates.
+
+    Shapes:
+        node_x (N, NUM_NODE_FEATURES) float32, edge_index (2, E) int64, edge_attr
+        (E, NUM_EDGE_FEATURES) float32, masks (K, E), valid (K,) bool, candidate_x
+        (K, NUM_CANDIDATE_FEATURES), for the network's N junctions and E roads.
+
+    An observation is a ``RouteObservation`` (what the Q-network reads), not a flat array, so the
+    space checks membership but cannot sample: an observation needs a live SUMO state behind it.
+    """
+
+    def __init__(self, num_nodes: int, num_edges: int, k: int) -> None:
+        super().__init__(shape=None, dtype=None)
+        self.num_nodes, self.num_edges, self.k = int(num_nodes), int(num_edges), int(k)
+
+    def contains(self, x: Any) -> bool:
+        if not isinstance(x, RouteObservation) or x.candidate_x is None:
+            return False
+        g = x.graph
+        return (
+            tuple(g.node_x.shape) == (self.num_nodes, len(NODE_FEATURE_NAMES))
+            and tuple(g.edge_index.shape) == (2, self.num_edges)
+            and tuple(g.edge_attr.shape) == (self.num_edges, len(EDGE_FEATURE_NAMES))
+            and tuple(x.masks.shape) == (self.k, self.num_edges)
+            and tuple(x.valid.shape) == (self.k,)
+            and tuple(x.candidate_x.shape) == (self.k, len(CANDIDATE_FEATURE_NAMES))
+        )
+
+    def sample(self, mask: Any = None, probability: Any = None) -> RouteObservation:
+        raise NotImplementedError(
+            "route observations come from SUMO and cannot be sampled; call RouteEnv.reset() or step() "
+            "for one, or sample the action_space instead"
+        )
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, RouteObservationSpace) and (other.num_nodes, other.num_edges, other.k) == (
+            self.num_nodes, self.num_edges, self.k,
+        )
+
+    def __repr__(self) -> str:
+        return f"RouteObservationSpace(num_nodes={self.num_nodes}, num_edges={self.num_edges}, k={self.k})"
+
+
 class RouteEnv(gym.Env):
     """K-candidate route choice among live SUMO traffic. See the module docstring."""
 
@@ -118,6 +169,7 @@ class RouteEnv(gym.Env):
         self._free_flow = Snapshot.free_flow(self.network)
         self.travel_times = TravelTimeSmoother(self.network)
         self.action_space = gym.spaces.Discrete(config.k)
+        self.observation_space = RouteObservationSpace(self.network.num_junctions, self.network.num_edges, config.k)
         self._rng = np.random.default_rng(seed)
         self._state_file: Path | None = None
         self._tmp = tempfile.TemporaryDirectory(prefix="edgeroute-env-")

@@ -11,10 +11,12 @@ import pytest
 import torch
 
 from models.bundle import load_bundle
-from models.features import IMMEDIATE_REWARD_COLUMN
+from models.dqn import RouteObservation
+from models.features import CANDIDATE_FEATURE_NAMES, IMMEDIATE_REWARD_COLUMN, FeatureBuilder
 from models.preferences import DPM_V1
 from models.rewards import RewardWeights, route_reward_from_snapshot, time_reward
-from simulator_bridge.route_env import EnvConfig, RouteEnv
+from models.snapshot import Snapshot
+from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteObservationSpace
 from simulator_bridge.scenario import Scenario
 
 SMALL = EnvConfig(requests_per_episode=6, request_interval_s=4.0, k=4, max_start_offset_s=30.0)
@@ -33,6 +35,7 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
         warmup = SMALL.smoothing_warmup_s
         assert reference + warmup <= info["sim_time"] <= reference + SMALL.max_start_offset_s + warmup + 1
         assert obs.masks.shape == (SMALL.k, scenario.network.num_edges)
+        assert obs in env.observation_space and env.action_space.n == SMALL.k
         steps, done = 0, False
         while not done:
             request = env.request
@@ -52,6 +55,7 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
             # The head reads each candidate's immediate reward: the one the step pays.
             assert float(request.observation.candidate_x[len(request.candidates) - 1, IMMEDIATE_REWARD_COLUMN]) == pytest.approx(expected.total)
             obs, reward, done, truncated, info = env.step(len(request.candidates) - 1)
+            assert obs in env.observation_space
             assert reward == pytest.approx(expected.total)
             assert 0.0 <= reward <= 1.0 and not truncated
             steps += 1
@@ -275,3 +279,19 @@ def test_the_shipped_generic_model_avoids_a_long_red_and_keeps_a_short_one(scena
     light = signal["light_edge"]
     assert light not in signal["red_120s"]["edges"] and light in signal["red_15s"]["edges"]
     assert (tmp_path / "signal.png").stat().st_size > 5000
+
+
+def test_the_observation_space_checks_shapes_and_refuses_to_sample(scenario: Scenario) -> None:
+    net = scenario.network
+    space = RouteObservationSpace(net.num_junctions, net.num_edges, 4)
+    graph = FeatureBuilder(net).build(Snapshot.free_flow(net), source=0, destination=1)
+    k, e = 4, net.num_edges
+    masks, valid = torch.zeros((k, e)), torch.tensor([True, False, False, False])
+    good = RouteObservation(graph, masks, valid, torch.zeros((k, len(CANDIDATE_FEATURE_NAMES))))
+    assert good in space
+    assert RouteObservation(graph, masks[:3], valid[:3], torch.zeros((3, len(CANDIDATE_FEATURE_NAMES)))) not in space
+    assert RouteObservation(graph, masks, valid) not in space  # no candidate features
+    assert "not an observation" not in space
+    assert space == RouteObservationSpace(net.num_junctions, net.num_edges, 4) != RouteObservationSpace(net.num_junctions, net.num_edges, 5)
+    with pytest.raises(NotImplementedError, match="sample the action_space"):
+        space.sample()
