@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from models.network import RoadNetwork
-from models.preferences import ATTRIBUTES, VOCABULARY
+from models.preferences import ATTRIBUTES, VOCABULARY, static_attribute_codes
 from models.profiling import OccupancyLog, profile_driver
 from models.trajectory import TrajectoryRecords, read_trajectories, write_trajectories
 from reporting import write_json_report
@@ -82,10 +82,8 @@ def drive(network: RoadNetwork, truth: dict[str, str], records: int, rng: np.ran
     t = np.arange(traversals * per_edge) / SAMPLE_HZ
     start_t = t[::per_edge]
     high = (start_t // 1800).astype(int) % 2 == 1
-    codes = {
-        "road_type": network.road_type[edges], "lanes": np.clip(network.lanes[edges], 1, 3) - 1,
-        "complexity": network.complexity[edges], "traffic": high.astype(int),
-    }
+    static = static_attribute_codes(network, edges)
+    codes = {"road_type": static[:, 0], "lanes": static[:, 1], "complexity": static[:, 2], "traffic": high.astype(int)}
     mismatches = sum(codes[a] != VOCABULARY[a].index(truth[a]) for a in ATTRIBUTES)
     aggressive = mismatches > 1
     n = traversals * per_edge

@@ -179,6 +179,15 @@ def encode_codes(codes: np.ndarray) -> np.ndarray:
     return out.reshape(codes.shape[:-1] + (ENCODED_SIZE,))
 
 
+def static_attribute_codes(network: RoadNetwork, edges: np.ndarray | None = None) -> np.ndarray:
+    """(n, 3) int64 codes of road type, lanes and complexity (``VOCABULARY`` positions) of ``edges``
+    (every edge when None): the attributes of h that do not change with the traffic."""
+    picked = slice(None) if edges is None else np.asarray(edges, dtype=np.intp)
+    return np.column_stack(
+        [network.road_type[picked], np.clip(network.lanes[picked], 1, 3) - 1, network.complexity[picked]]
+    ).astype(np.int64)
+
+
 def edge_attribute_codes(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     """(E, 4) int64 codes of every edge's environment vector h at the snapshot's time."""
     if snapshot.num_edges != network.num_edges:
@@ -187,9 +196,7 @@ def edge_attribute_codes(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray
             "use a snapshot published for this network"
         )
     codes = np.empty((network.num_edges, len(ATTRIBUTES)), dtype=np.int64)
-    codes[:, 0] = network.road_type
-    codes[:, 1] = np.clip(network.lanes, 1, 3) - 1
-    codes[:, 2] = network.complexity
+    codes[:, :3] = static_attribute_codes(network)
     codes[:, 3] = snapshot.occupancy >= TRAFFIC_HIGH_OCCUPANCY
     return codes
 

@@ -78,7 +78,7 @@ import numpy as np
 
 from models.behaviour import BehaviourThresholds, Traversals, classify_traversals
 from models.network import RoadNetwork
-from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector
+from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector, static_attribute_codes
 from models.trajectory import ParseReport, TrajectoryRecords, read_trajectories
 
 UNKNOWN = "unknown"
@@ -302,9 +302,7 @@ def traversal_attribute_codes(
     entry = traffic_at == "entry"
     edge = traversals.edge
     codes = np.empty((len(edge), len(ATTRIBUTES)), dtype=np.int8)
-    codes[:, 0] = network.road_type[edge]
-    codes[:, 1] = np.clip(network.lanes[edge], 1, 3) - 1
-    codes[:, 2] = network.complexity[edge]
+    codes[:, :3] = static_attribute_codes(network, edge)
     if traffic is not None:
         codes[:, 3] = _traffic_codes(traffic(edge, traversals.time_start if entry else traversals.time_mid), len(edge))
     else:

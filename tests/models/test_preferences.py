@@ -23,6 +23,7 @@ from models.preferences import (
     PreferenceVector,
     cosine_similarity,
     edge_attribute_codes,
+    static_attribute_codes,
     encode_codes,
     most_similar,
     preference_similarity,
@@ -119,6 +120,10 @@ def test_edge_attribute_codes(grid: RoadNetwork) -> None:
     short = dataclasses.replace(snap, **{f: getattr(snap, f)[:-1] for f in ("occupancy", "vehicle_count", "mean_speed", "travel_time", "future_usage", "signal_state", "time_to_green")})
     with pytest.raises(ValueError, match=f"{e - 1} edges but the network has {e}"):
         edge_attribute_codes(net, short)
+    # The traffic-free part, for a subset of edges in any order (profiling's traversals).
+    picked = np.array([3, 0, 3])
+    np.testing.assert_array_equal(static_attribute_codes(net, picked), codes[picked, :3])
+    np.testing.assert_array_equal(static_attribute_codes(net), codes[:, :3])
 
 
 def test_cosine_similarity_by_hand() -> None:
