@@ -22,13 +22,17 @@ import zlib
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from models.atomic_write import write_atomic
 from models.errors import EdgerouteError
+
+if TYPE_CHECKING:
+    from models.preferences import PreferenceVector
+    from models.rewards import RewardWeights
 
 FORMAT_VERSION = 1
 MANIFEST_NAME = "manifest.json"
@@ -86,6 +90,26 @@ class BundleManifest(_Strict):
     @property
     def ref(self) -> str:
         return f"{self.id}@{self.version}"
+
+    def preference_vector(self) -> PreferenceVector | None:
+        """The attribute vector h_v with its priorities (None for a bundle without one)."""
+        from models.preferences import PreferenceError, PreferenceVector
+
+        if self.attribute_vector is None and not self.priorities:
+            return None
+        try:
+            return PreferenceVector.from_dict({**(self.attribute_vector or {}), "priorities": list(self.priorities)})
+        except PreferenceError as exc:
+            raise BundleError(f"bundle {self.ref} attribute_vector/priorities: {exc}") from None
+
+    def weights(self) -> RewardWeights:
+        """The reward weights ω the model was trained with."""
+        from models.rewards import RewardWeights
+
+        try:
+            return RewardWeights.from_dict(self.reward_weights.model_dump())
+        except ValueError as exc:  # its messages start "reward weights ..."
+            raise BundleError(f"bundle {self.ref} {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -262,19 +286,8 @@ def load_bundle_bytes(
         )
     if manifest.kind == "preference" and not manifest.attribute_vector:
         raise BundleError(f"preference bundle {manifest.ref} has no attribute_vector")
-    if manifest.attribute_vector is not None or manifest.priorities:
-        from models.preferences import PreferenceError, PreferenceVector
-
-        try:
-            PreferenceVector.from_dict({**(manifest.attribute_vector or {}), "priorities": list(manifest.priorities)})
-        except PreferenceError as exc:
-            raise BundleError(f"bundle {manifest.ref} attribute_vector/priorities: {exc}") from None
-    from models.rewards import RewardWeights
-
-    try:
-        RewardWeights.from_dict(manifest.reward_weights.model_dump())
-    except ValueError as exc:  # its messages start "reward weights ..."
-        raise BundleError(f"bundle {manifest.ref} {exc}") from None
+    manifest.preference_vector()
+    manifest.weights()
     return LoadedBundle(manifest=manifest, state_dict=state_dict, sha256=hashlib.sha256(data).hexdigest())
 
 

@@ -67,7 +67,7 @@ from models.features import (
 )
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, junction_costs, shared_length_fraction
-from models.preferences import PreferenceError, PreferenceVector, most_similar, preference_similarity
+from models.preferences import PreferenceVector, most_similar, preference_similarity
 from models.qnet import BasePass, QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
@@ -120,7 +120,7 @@ class ActiveModel:
 
     @property
     def reward_weights(self) -> RewardWeights:
-        return RewardWeights.from_dict(self.manifest.reward_weights.model_dump())
+        return self.manifest.weights()
 
     @classmethod
     def from_bundle(cls, bundle: LoadedBundle) -> "ActiveModel":
@@ -137,12 +137,7 @@ class ActiveModel:
             raise BundleError(f"bundle {manifest.ref} weights do not fit its architecture: {exc}") from None
         qnet.eval()
         qnet.requires_grad_(False)
-        preference = None
-        if manifest.attribute_vector:
-            try:
-                preference = PreferenceVector.from_dict({**manifest.attribute_vector, "priorities": list(manifest.priorities)})
-            except PreferenceError as exc:
-                raise BundleError(f"bundle {manifest.ref} attribute_vector: {exc}") from None
+        preference = manifest.preference_vector()
         if manifest.reward_weights.satisfaction > 0 and preference is None and manifest.kind == "generic":
             raise BundleError(
                 f"generic bundle {manifest.ref} weighs driver satisfaction ({manifest.reward_weights.satisfaction}) "

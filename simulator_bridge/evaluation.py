@@ -139,14 +139,13 @@ def _qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
 
 
 def _bundle_preference(bundle: LoadedBundle) -> PreferenceVector | None:
-    manifest = bundle.manifest
-    return PreferenceVector(**manifest.attribute_vector, priorities=tuple(manifest.priorities)) if manifest.attribute_vector else None
+    return bundle.manifest.preference_vector()
 
 
 def _candidate_x_builder(bundle: LoadedBundle) -> Callable[[RoadNetwork, Snapshot, list[CandidatePath], float, int], torch.Tensor]:
     """``build(net, snapshot, paths, ideal_time, k)``: the candidate features as the bundle's model
     reads them, with the immediate rewards under its own weights and attribute vector."""
-    weights = RewardWeights.from_dict(bundle.manifest.reward_weights.model_dump())
+    weights = bundle.manifest.weights()
     preference = _bundle_preference(bundle)
 
     def build(net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int) -> torch.Tensor:
