@@ -37,7 +37,7 @@ import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import scipy.stats
@@ -64,6 +64,10 @@ from models.snapshot import SIGNAL_RED, Snapshot
 from simulator_bridge.figures import save_figure
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
+
+if TYPE_CHECKING:
+    import matplotlib.axes
+
 
 EVAL_SEED_BASE = 5_000  # disjoint from training (episode seeds) and training-time evaluation seeds
 DRAIN_LIMIT_S = 1_800.0
