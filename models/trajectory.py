@@ -17,7 +17,7 @@ import io
 import json
 import math
 import zlib
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
@@ -545,23 +545,6 @@ def read_trajectories(
         report.format = detect_format(path)
     parts = list(iter_trajectory_chunks(path, network, report, chunk_rows))
     records = TrajectoryRecords.concatenate(parts) if parts else None
-    return _match_and_check(records, report, network, matcher_config)
-
-
-def records_from_rows(
-    rows: Iterable[Mapping[str, object]], network: RoadNetwork, *, matcher_config: MapMatchingConfig | None = None
-) -> tuple[TrajectoryRecords, ParseReport]:
-    """Parse in-memory mappings (e.g. a JSON request body) by the file rules; "line" = 1-based row number."""
-    objs = list(rows)
-    report = ParseReport(path="<rows>", format="rows", total_rows=len(objs))
-    if not objs:
-        raise TrajectoryError("no trajectory rows given")
-    present = set().union(*(o.keys() for o in objs)) & set(ALL_FIELDS)
-    _check_columns(present | {TIME_HEADWAY}, Path("<rows>"), "the rows")
-    raw = _raw_from_objects(objs)
-    bad: list[tuple[int, str]] = []
-    records = _ChunkParser(network).parse(np.arange(1, len(objs) + 1, dtype=np.int64), raw, bad)
-    report.bad_rows = sorted(bad)
     return _match_and_check(records, report, network, matcher_config)
 
 

@@ -19,7 +19,6 @@ from models.trajectory import (
     detect_format,
     iter_trajectory_chunks,
     read_trajectories,
-    records_from_rows,
     to_float_column,
     write_trajectories,
 )
@@ -307,13 +306,6 @@ def test_json_nested_too_deeply_is_a_bad_row_not_a_crash(tmp_path: Path, net: Ro
     records, report = read_trajectories(path, net)
     assert len(records) == 1
     assert report.bad_rows == [(2, "not valid JSON: nested too deeply (a record is one flat object)")]
-
-
-def test_records_from_rows_uses_the_same_rules(net: RoadNetwork) -> None:
-    good = {"timestamp": 0.0, "longitudinal_position": 0.0, "lateral_position": 0.0, "longitudinal_acceleration": 0.1,
-            "lateral_acceleration": 0.0, "time_headway": None, "longitudinal_speed": 5.0, "edge": "e2"}
-    records, report = records_from_rows([good, good], net)
-    assert len(records) == 1 and report.bad_rows == [(2, "timestamp 0 repeats the previous usable row's")]
 
 
 def test_to_float_column_tells_missing_from_invalid() -> None:
