@@ -1,7 +1,13 @@
 """Dependency providers: what a request handler may use, as ``Annotated`` aliases.
 
 Everything lives in one ``Resources`` object made in the app's lifespan (``app.state.resources``);
-each provider hands out one part of it, so tests replace a part with ``app.dependency_overrides``.
+each provider (``get_trips``, ``get_planner``, ...) hands out one part of it, and a handler takes
+the parts it uses (``trips: TripsDep, planner: PlannerDep``). A test swaps a part for every handler
+that takes it with ``app.dependency_overrides[get_trips] = ...``. An override reaches only what a
+handler gets through its parameters: the per-worker runtimes (``VehicleRuntime`` behind telemetry
+and its re-plans, ``JobRunner`` behind background profiling), the WebSocket handler and the
+background tasks read the bundle itself, and the registry watcher keeps the registry it was made
+with.
 
 **Auth.** A key arrives as ``Authorization: Bearer KEY`` or ``X-API-Key: KEY`` (streams may also
 pass ``?api_key=KEY``, since browsers cannot set headers on a WebSocket or EventSource). It is
@@ -13,11 +19,12 @@ clients are served as an operator (``Settings.anonymous_loopback``) and everyone
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import ipaddress
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Literal, Protocol
 
 from fastapi import Depends
 from starlette.requests import HTTPConnection
@@ -29,6 +36,12 @@ from service.metrics import Metrics
 from service.planner import Planner
 from service.registry_watcher import RegistryWatcher
 from service.settings import Settings
+from service.stores import Stores
+from service.stores.base import BundleRegistry, ProfileStore, PushHub, TripStore
+
+if TYPE_CHECKING:  # both routers import this module
+    from service.routers.drivers import JobRunner
+    from service.routers.vehicles import VehicleRuntime
 
 Role = Literal["vehicle", "operator"]
 
@@ -125,6 +138,12 @@ def authenticate(connection: HTTPConnection, keys: KeyRing) -> Principal:
 # ---- resources --------------------------------------------------------------------------------
 
 
+class Stoppable(Protocol):
+    """A background thread's handle (the SUMO bridge, a state follower, a client closer)."""
+
+    def stop(self) -> None: ...
+
+
 @dataclass
 class Resources:
     """Everything the request handlers share, made once per worker by the lifespan."""
@@ -132,18 +151,17 @@ class Resources:
     settings: Settings
     network: RoadNetwork
     planner: Planner
-    stores: Any
-    """``service.stores`` Stores: profiles, registry, trips, push, close()."""
+    stores: Stores
     live: LiveState
     watcher: RegistryWatcher
     metrics: Metrics
     keys: KeyRing
-    jobs: Any
-    """``service.routers.drivers.JobRunner``: background trajectory profiling."""
-    vehicles: Any
-    """``service.routers.vehicles.VehicleRuntime``: telemetry, re-plan triggers and push."""
+    jobs: JobRunner
+    """Background trajectory profiling."""
+    vehicles: VehicleRuntime
+    """Telemetry, re-plan triggers and push."""
     mode: Literal["embedded", "edge"]
-    background: list[Any] = field(default_factory=list)
+    background: list[asyncio.Task[None] | Stoppable] = field(default_factory=list)
     """Threads and tasks to stop at shutdown (each has ``stop()`` or is an asyncio task)."""
 
 
@@ -170,23 +188,27 @@ async def get_settings(resources: ResourcesDep) -> Settings:
     return resources.settings
 
 
+async def get_network(resources: ResourcesDep) -> RoadNetwork:
+    return resources.network
+
+
 async def get_planner(resources: ResourcesDep) -> Planner:
     return resources.planner
 
 
-async def get_profiles(resources: ResourcesDep) -> Any:
+async def get_profiles(resources: ResourcesDep) -> ProfileStore:
     return resources.stores.profiles
 
 
-async def get_registry(resources: ResourcesDep) -> Any:
+async def get_registry(resources: ResourcesDep) -> BundleRegistry:
     return resources.stores.registry
 
 
-async def get_trips(resources: ResourcesDep) -> Any:
+async def get_trips(resources: ResourcesDep) -> TripStore:
     return resources.stores.trips
 
 
-async def get_push(resources: ResourcesDep) -> Any:
+async def get_push(resources: ResourcesDep) -> PushHub:
     return resources.stores.push
 
 
@@ -202,26 +224,46 @@ async def get_metrics(resources: ResourcesDep) -> Metrics:
     return resources.metrics
 
 
-async def require_vehicle(connection: HTTPConnection, resources: ResourcesDep) -> Principal:
+async def get_keys(resources: ResourcesDep) -> KeyRing:
+    return resources.keys
+
+
+async def get_jobs(resources: ResourcesDep) -> JobRunner:
+    return resources.jobs
+
+
+async def get_vehicles(resources: ResourcesDep) -> VehicleRuntime:
+    return resources.vehicles
+
+
+KeysDep = Annotated[KeyRing, Depends(get_keys)]
+
+
+async def require_vehicle(connection: HTTPConnection, keys: KeysDep) -> Principal:
     """A vehicle or an operator key."""
-    return authenticate(connection, resources.keys)
+    return authenticate(connection, keys)
 
 
-async def require_operator(connection: HTTPConnection, resources: ResourcesDep) -> Principal:
-    principal = authenticate(connection, resources.keys)
+async def require_operator(connection: HTTPConnection, keys: KeysDep) -> Principal:
+    principal = authenticate(connection, keys)
     if not principal.is_operator:
         raise ProblemError(403, "this endpoint needs an operator key; vehicle keys may not manage models", slug="forbidden")
     return principal
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
+NetworkDep = Annotated[RoadNetwork, Depends(get_network)]
 PlannerDep = Annotated[Planner, Depends(get_planner)]
-ProfilesDep = Annotated[Any, Depends(get_profiles)]
-RegistryDep = Annotated[Any, Depends(get_registry)]
-TripsDep = Annotated[Any, Depends(get_trips)]
-PushDep = Annotated[Any, Depends(get_push)]
+ProfilesDep = Annotated[ProfileStore, Depends(get_profiles)]
+RegistryDep = Annotated[BundleRegistry, Depends(get_registry)]
+TripsDep = Annotated[TripStore, Depends(get_trips)]
+PushDep = Annotated[PushHub, Depends(get_push)]
 LiveStateDep = Annotated[LiveState, Depends(get_live_state)]
 WatcherDep = Annotated[RegistryWatcher, Depends(get_watcher)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+# Forward references: the runtimes live in the routers that import this module. FastAPI needs only
+# the ``Depends`` of these parameters, not their types.
+JobsDep = Annotated["JobRunner", Depends(get_jobs)]
+VehiclesDep = Annotated["VehicleRuntime", Depends(get_vehicles)]
 VehicleAuth = Annotated[Principal, Depends(require_vehicle)]
 OperatorAuth = Annotated[Principal, Depends(require_operator)]

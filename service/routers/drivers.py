@@ -22,6 +22,7 @@ import os
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -33,10 +34,11 @@ from models.keys import profile_job_field
 from models.network import RoadNetwork
 from models.preferences import PreferenceVector
 from models.profiling import profile_trajectory_file
-from service.deps import Principal, ResourcesDep, VehicleAuth
+from service.deps import JobsDep, NetworkDep, Principal, ProfilesDep, Resources, SettingsDep, VehicleAuth
 from service.errors import ProblemError
 from service.routers.routes import bounded, effective_preference
 from service.schemas import ID_PATTERN, JobPublic, PreferencesCreate, PreferencesPublic, TrajectoryResultPublic
+from service.stores.base import ProfileStore
 
 log = logging.getLogger("edgeroute.service.drivers")
 
@@ -81,8 +83,7 @@ def _profile(path: Path, network: RoadNetwork) -> tuple[dict[str, Any], dict[str
     return profile.to_dict(), report.to_dict()
 
 
-async def _store_derived(resources: Any, driver_id: str, derived: dict[str, Any], report: dict[str, Any]) -> dict[str, Any]:
-    profiles = resources.stores.profiles
+async def _store_derived(profiles: ProfileStore, driver_id: str, derived: dict[str, Any], report: dict[str, Any]) -> dict[str, Any]:
     record = await profiles.get(driver_id) or {"driver_id": driver_id, "explicit": None}
     record.update(derived=derived, report=report, updated_at=time.time())
     await profiles.put(driver_id, record)
@@ -92,7 +93,7 @@ async def _store_derived(resources: Any, driver_id: str, derived: dict[str, Any]
 class JobRunner:
     """Background trajectory profiling of this worker; job states live in the profile store."""
 
-    def __init__(self, resources_ref: Any) -> None:
+    def __init__(self, resources_ref: Callable[[], Resources]) -> None:
         self._resources = resources_ref
         # Each running job with what close() needs if it cancels it: the record and the upload.
         self._tasks: dict[asyncio.Task[None], tuple[dict[str, Any], Path]] = {}
@@ -103,7 +104,7 @@ class JobRunner:
         When the job cannot be recorded (the store is down) nothing will ever read the file, so it
         is removed before the error goes on.
         """
-        job = {"job_id": uuid.uuid4().hex, "driver_id": driver_id, "status": "pending", "created_at": time.time()}
+        job: dict[str, Any] = {"job_id": uuid.uuid4().hex, "driver_id": driver_id, "status": "pending", "created_at": time.time()}
         try:
             await self._resources().stores.profiles.put(job_key(job["job_id"]), job)
             task = asyncio.create_task(self._run(job, path), name=f"profile-{job['job_id']}")
@@ -120,7 +121,7 @@ class JobRunner:
         try:
             await profiles.put(job_key(job["job_id"]), {**job, "status": "running"})
             derived, report = await asyncio.to_thread(_profile, path, resources.network)
-            record = await _store_derived(resources, job["driver_id"], derived, report)
+            record = await _store_derived(profiles, job["driver_id"], derived, report)
             done = {**job, "status": "done", "finished_at": time.time(), "report": report, "profile": profile_public(job["driver_id"], record)}
             await profiles.put(job_key(job["job_id"]), done)
         except asyncio.CancelledError:
@@ -164,10 +165,9 @@ class JobRunner:
 
 
 @router.put("/drivers/{driver_id}/preferences", response_model=PreferencesPublic, summary="Set a driver's explicit preferences")
-async def put_preferences(driver_id: DriverIdPath, body: PreferencesCreate, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
+async def put_preferences(driver_id: DriverIdPath, body: PreferencesCreate, principal: VehicleAuth, profiles: ProfilesDep) -> dict[str, Any]:
     _check_access(principal, driver_id)
     vector = PreferenceVector.from_dict(body.model_dump())  # duplicate priorities are refused here
-    profiles = resources.stores.profiles
     record = await profiles.get(driver_id) or {"driver_id": driver_id, "derived": None}
     record.update(explicit=vector.to_dict(), updated_at=time.time())
     await profiles.put(driver_id, record)
@@ -175,19 +175,18 @@ async def put_preferences(driver_id: DriverIdPath, body: PreferencesCreate, prin
 
 
 @router.get("/drivers/{driver_id}/preferences", response_model=PreferencesPublic, summary="Read a driver's profile")
-async def get_preferences(driver_id: DriverIdPath, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
+async def get_preferences(driver_id: DriverIdPath, principal: VehicleAuth, profiles: ProfilesDep) -> dict[str, Any]:
     _check_access(principal, driver_id)
-    record = await resources.stores.profiles.get(driver_id)
+    record = await profiles.get(driver_id)
     if record is None:
         raise ProblemError(404, f"driver {driver_id!r} has no stored profile; PUT preferences or POST trajectories first", slug="not-found")
     return profile_public(driver_id, record)
 
 
 @router.delete("/drivers/{driver_id}/preferences", status_code=204, summary="Remove a driver's explicit preferences")
-async def delete_preferences(driver_id: DriverIdPath, principal: VehicleAuth, resources: ResourcesDep) -> Response:
+async def delete_preferences(driver_id: DriverIdPath, principal: VehicleAuth, profiles: ProfilesDep) -> Response:
     """Removes the explicit vector; a profile derived from trajectories stays (and then serves)."""
     _check_access(principal, driver_id)
-    profiles = resources.stores.profiles
     record = await profiles.get(driver_id)
     if record is None or record.get("explicit") is None:
         raise ProblemError(404, f"driver {driver_id!r} has no explicit preferences to remove", slug="not-found")
@@ -227,27 +226,35 @@ async def _spool(request: Request) -> tuple[Path, int]:
     responses={202: {"model": JobPublic, "description": "a large upload, profiled in the background"}},
     summary="Upload a driving history (CSV or JSON Lines) and derive the driver's profile",
 )
-async def upload_trajectories(driver_id: DriverIdPath, request: Request, principal: VehicleAuth, resources: ResourcesDep) -> Any:
+async def upload_trajectories(
+    driver_id: DriverIdPath,
+    request: Request,
+    principal: VehicleAuth,
+    settings: SettingsDep,
+    network: NetworkDep,
+    profiles: ProfilesDep,
+    jobs: JobsDep,
+) -> Any:
     """The body is the file itself: ``text/csv`` or ``application/x-ndjson`` (else sniffed)."""
     _check_access(principal, driver_id)
     path, size = await _spool(request)
     if size == 0:
         path.unlink(missing_ok=True)
         raise ProblemError(422, "the upload is empty; send the trajectory file as the request body", slug="bad-trajectory")
-    if size > resources.settings.async_upload_bytes:
-        job = await resources.jobs.submit(driver_id, path)
+    if size > settings.async_upload_bytes:
+        job = await jobs.submit(driver_id, path)
         return JSONResponse(JobPublic(**job).model_dump(), status_code=202, headers={"Location": f"/v1/jobs/{job['job_id']}"})
     try:
-        derived, report = await asyncio.to_thread(_profile, path, resources.network)
+        derived, report = await asyncio.to_thread(_profile, path, network)
     finally:
         path.unlink(missing_ok=True)
-    record = await _store_derived(resources, driver_id, derived, report)
+    record = await _store_derived(profiles, driver_id, derived, report)
     return {"driver_id": driver_id, "report": report, "profile": profile_public(driver_id, record)}
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, summary="Poll a background profiling job")
-async def get_job(job_id: JobIdPath, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
-    job = await resources.jobs.get(job_id)
+async def get_job(job_id: JobIdPath, principal: VehicleAuth, jobs: JobsDep) -> dict[str, Any]:
+    job = await jobs.get(job_id)
     if job is None:
         raise ProblemError(404, f"no job {job_id}", slug="not-found")
     _check_access(principal, job["driver_id"])

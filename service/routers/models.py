@@ -20,10 +20,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path as PathParam, Query, Request, Response
 from fastapi.responses import JSONResponse
 
-from service.deps import OperatorAuth, ResourcesDep
+from service.deps import OperatorAuth, RegistryDep, WatcherDep
+from service.registry_watcher import RegistryWatcher
 from service.errors import ProblemError
 from service.schemas import ActivationPublic, ModelIdPublic, ModelPublic
-from service.stores.base import BundleRecord
+from service.stores.base import BundleRecord, BundleRegistry
 
 log = logging.getLogger("edgeroute.service.models")
 
@@ -52,39 +53,37 @@ def model_public(record: BundleRecord, active: dict[str, int], serving: set[str]
     }
 
 
-def _serving(resources: Any) -> set[str]:
-    return {m.ref for m in resources.watcher.current.models}
+def _serving(watcher: RegistryWatcher) -> set[str]:
+    return {m.ref for m in watcher.current.models}
 
 
-async def _record(resources: Any, bundle_id: str, version: int | None) -> BundleRecord:
-    record = await resources.stores.registry.get(bundle_id, version)
+async def _record(registry: BundleRegistry, bundle_id: str, version: int | None) -> BundleRecord:
+    record = await registry.get(bundle_id, version)
     if record is None:
         which = f"{bundle_id}@{version}" if version is not None else bundle_id
         raise ProblemError(404, f"no bundle {which} in the registry; GET /v1/models lists them", slug="not-found")
     return record
 
 
-async def activate_checked(resources: Any, bundle_id: str, version: int) -> dict[str, Any]:
+async def activate_checked(registry: BundleRegistry, watcher: RegistryWatcher, bundle_id: str, version: int) -> dict[str, Any]:
     """Vet the archive, build the set that would serve, then swap atomically and refresh this worker."""
-    registry = resources.stores.registry
     archive = await registry.archive(bundle_id, version)
     if archive is None:
         raise ProblemError(404, f"no archive of bundle {bundle_id}@{version} in the registry", slug="not-found")
-    await asyncio.to_thread(resources.watcher.vet, archive)
-    await resources.watcher.prospective(bundle_id, version)
+    await asyncio.to_thread(watcher.vet, archive)
+    await watcher.prospective(bundle_id, version)
     previous = await registry.activate(bundle_id, version)
-    await resources.watcher.refresh()
+    await watcher.refresh()
     return {"id": bundle_id, "active_version": version, "previous_version": previous}
 
 
-async def _remove_unactivated(resources: Any, bundle_id: str, version: int) -> None:
+async def _remove_unactivated(registry: BundleRegistry, bundle_id: str, version: int) -> None:
     """Delete a just-uploaded version whose activation failed, unless the swap itself went through.
 
     An activation can fail after the registry swapped (refreshing this worker, say); the version
     then serves on every worker that polls the registry, and deleting it would leave its id with
     no active version at all, so it is kept.
     """
-    registry = resources.stores.registry
     try:
         if (await registry.active()).get(bundle_id) == version:
             return
@@ -97,14 +96,15 @@ async def _remove_unactivated(resources: Any, bundle_id: str, version: int) -> N
 async def upload_model(
     request: Request,
     principal: OperatorAuth,
-    resources: ResourcesDep,
+    registry: RegistryDep,
+    watcher: WatcherDep,
     activate: Annotated[bool, Query(description="activate it right after the upload")] = False,
 ) -> Any:
     """The body is the bundle archive (``application/zip`` or ``application/octet-stream``)."""
     archive = await request.body()
     if not archive:
         raise ProblemError(422, "the upload is empty; send the .bundle file as the request body", slug="bad-bundle")
-    bundle, _model = await asyncio.to_thread(resources.watcher.vet, archive)
+    bundle, _model = await asyncio.to_thread(watcher.vet, archive)
     manifest = bundle.manifest
     record = BundleRecord(
         bundle_id=manifest.id,
@@ -113,38 +113,37 @@ async def upload_model(
         sha256=bundle.sha256,
         uploaded_at=time.time(),
     )
-    registry = resources.stores.registry
     await registry.add(record, archive)
     if activate:
         try:
-            await activate_checked(resources, manifest.id, manifest.version)
+            await activate_checked(registry, watcher, manifest.id, manifest.version)
         except Exception:
             # The client hears that the upload failed, so it must not stay stored: a retry would
             # then meet a 409 for a bundle it was told was refused.
-            await _remove_unactivated(resources, manifest.id, manifest.version)
+            await _remove_unactivated(registry, manifest.id, manifest.version)
             raise
     stored = await registry.get(manifest.id, manifest.version) or record
-    body = model_public(stored, await registry.active(), _serving(resources))
+    body = model_public(stored, await registry.active(), _serving(watcher))
     return JSONResponse(ModelPublic(**body).model_dump(), status_code=201, headers={"Location": f"/v1/models/{manifest.id}?version={manifest.version}"})
 
 
 @router.get("/models", response_model=list[ModelPublic], summary="List every uploaded bundle version")
-async def list_models(principal: OperatorAuth, resources: ResourcesDep) -> list[dict[str, Any]]:
-    registry = resources.stores.registry
+async def list_models(principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep) -> list[dict[str, Any]]:
     active = await registry.active()
-    serving = _serving(resources)
+    serving = _serving(watcher)
     return [model_public(r, active, serving) for r in await registry.list()]
 
 
 @router.get("/models/{bundle_id}", response_model=ModelIdPublic, summary="Read one bundle id and its versions")
-async def get_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources: ResourcesDep, version: VersionQuery = None) -> dict[str, Any]:
-    registry = resources.stores.registry
+async def get_model(
+    bundle_id: BundleIdPath, principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep, version: VersionQuery = None
+) -> dict[str, Any]:
     records = [r for r in await registry.list() if r.bundle_id == bundle_id and (version is None or r.version == version)]
     if not records:
         which = f"{bundle_id}@{version}" if version is not None else bundle_id
         raise ProblemError(404, f"no bundle {which} in the registry; GET /v1/models lists them", slug="not-found")
     active = await registry.active()
-    serving = _serving(resources)
+    serving = _serving(watcher)
     return {
         "id": bundle_id,
         "active_version": active.get(bundle_id),
@@ -154,38 +153,42 @@ async def get_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources:
 
 
 @router.post("/models/{bundle_id}/activate", response_model=ActivationPublic, summary="Activate a version (default: the newest)")
-async def activate_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources: ResourcesDep, version: VersionQuery = None) -> dict[str, Any]:
+async def activate_model(
+    bundle_id: BundleIdPath, principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep, version: VersionQuery = None
+) -> dict[str, Any]:
     if version is None:
-        versions = [r.version for r in await resources.stores.registry.list() if r.bundle_id == bundle_id]
+        versions = [r.version for r in await registry.list() if r.bundle_id == bundle_id]
         if not versions:
             raise ProblemError(404, f"no bundle {bundle_id} in the registry; upload it first (POST /v1/models)", slug="not-found")
         version = max(versions)
-    await _record(resources, bundle_id, version)
-    return await activate_checked(resources, bundle_id, version)
+    await _record(registry, bundle_id, version)
+    return await activate_checked(registry, watcher, bundle_id, version)
 
 
 @router.post("/models/{bundle_id}/rollback", response_model=ActivationPublic, summary="Re-activate the previously active version")
-async def rollback_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources: ResourcesDep) -> dict[str, Any]:
-    previous = await resources.stores.registry.previous(bundle_id)
+async def rollback_model(bundle_id: BundleIdPath, principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep) -> dict[str, Any]:
+    previous = await registry.previous(bundle_id)
     if previous is None:
         raise ProblemError(409, f"bundle {bundle_id} has no previous version to roll back to", slug="no-previous-version")
-    return await activate_checked(resources, bundle_id, previous)
+    return await activate_checked(registry, watcher, bundle_id, previous)
 
 
 @router.post("/models/{bundle_id}/deactivate", status_code=204, summary="Stop serving a bundle id (kept in the registry)")
-async def deactivate_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources: ResourcesDep) -> Response:
-    await _record(resources, bundle_id, None)
-    await resources.watcher.prospective(bundle_id, None)
-    await resources.stores.registry.deactivate(bundle_id)
-    await resources.watcher.refresh()
+async def deactivate_model(bundle_id: BundleIdPath, principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep) -> Response:
+    await _record(registry, bundle_id, None)
+    await watcher.prospective(bundle_id, None)
+    await registry.deactivate(bundle_id)
+    await watcher.refresh()
     return Response(status_code=204)
 
 
 @router.delete("/models/{bundle_id}", status_code=204, summary="Delete a version, or every version of an id")
-async def delete_model(bundle_id: BundleIdPath, principal: OperatorAuth, resources: ResourcesDep, version: VersionQuery = None) -> Response:
+async def delete_model(
+    bundle_id: BundleIdPath, principal: OperatorAuth, registry: RegistryDep, watcher: WatcherDep, version: VersionQuery = None
+) -> Response:
     """Deleting the active version stops serving it (the node is not ready without a generic model)."""
-    if not await resources.stores.registry.delete(bundle_id, version):
+    if not await registry.delete(bundle_id, version):
         which = f"{bundle_id}@{version}" if version is not None else bundle_id
         raise ProblemError(404, f"no bundle {which} in the registry", slug="not-found")
-    await resources.watcher.refresh()
+    await watcher.refresh()
     return Response(status_code=204)

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
-from service.deps import ResourcesDep
+from service.deps import MetricsDep, Resources, ResourcesDep
 from service.errors import problem_response
 from service.schemas import NetworkPublic
 
@@ -16,6 +16,8 @@ router = APIRouter(tags=["ops"])
 
 @router.get("/v1/network", response_model=NetworkPublic, summary="Describe the road network this node serves")
 async def network_info(
+    # The whole bundle: besides the network and the settings it reports the worker's mode, which
+    # only the bundle holds.
     resources: ResourcesDep,
     junctions: Annotated[bool, Query(description="also list every junction id with its position")] = False,
 ) -> dict[str, Any]:
@@ -51,7 +53,7 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-def readiness(resources: Any) -> tuple[bool, list[str], dict[str, Any]]:
+def readiness(resources: Resources) -> tuple[bool, list[str], dict[str, Any]]:
     """Whether this worker should get traffic, why not, and what it checked."""
     reasons: list[str] = []
     models = resources.watcher.current
@@ -72,7 +74,11 @@ def readiness(resources: Any) -> tuple[bool, list[str], dict[str, Any]]:
 
 
 @router.get("/readyz", summary="Readiness: a model is active and the live state is fresh", responses={503: {"description": "not ready"}})
-async def readyz(resources: ResourcesDep) -> Response:
+async def readyz(
+    # The whole bundle: readiness judges the worker as a whole (the models serving, the live state,
+    # the stores' backend, which only the bundle holds).
+    resources: ResourcesDep,
+) -> Response:
     ready, reasons, checks = readiness(resources)
     if ready:
         return JSONResponse({"ready": True, **checks})
@@ -80,5 +86,5 @@ async def readyz(resources: ResourcesDep) -> Response:
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics of this worker")
-async def metrics(resources: ResourcesDep) -> PlainTextResponse:
-    return PlainTextResponse(resources.metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+async def metrics(metrics: MetricsDep) -> PlainTextResponse:
+    return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")

@@ -11,7 +11,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from typing import Any
+from collections.abc import Awaitable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from fastapi import APIRouter
 
@@ -19,12 +20,28 @@ from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from models.preferences import PreferenceError, PreferenceVector
 from models.profiling import DriverProfile
-from service.deps import ResourcesDep, VehicleAuth
+from service.deps import (
+    LiveStateDep,
+    MetricsDep,
+    NetworkDep,
+    PlannerDep,
+    ProfilesDep,
+    SettingsDep,
+    TripsDep,
+    VehicleAuth,
+    VehiclesDep,
+    WatcherDep,
+)
 from service.errors import ProblemError
 from service.live_state import StateView
 from service.planner import RoutePlan
 from service.schemas import XY, LonLat, RouteCreate, RoutePublic
-from service.stores.base import StoreUnavailableError
+from service.stores.base import ProfileStore, StoreUnavailableError, TripStore
+
+if TYPE_CHECKING:  # the vehicles router imports this module
+    from service.routers.vehicles import VehicleRuntime
+
+T = TypeVar("T")
 
 log = logging.getLogger("edgeroute.service.routes")
 
@@ -83,7 +100,7 @@ def effective_preference(profile: dict[str, Any] | None) -> PreferenceVector | N
     return None
 
 
-async def bounded(awaitable: Any, timeout_s: float) -> Any:
+async def bounded(awaitable: Awaitable[T], timeout_s: float) -> T:
     """Await a store call, giving up after ``timeout_s`` with StoreUnavailableError.
 
     StoreUnavailableError is what a store raises when its backend fails, so callers handle a
@@ -96,12 +113,12 @@ async def bounded(awaitable: Any, timeout_s: float) -> Any:
         raise StoreUnavailableError(f"a store did not answer within {timeout_s:g} s; retry in a moment") from None
 
 
-async def load_profile(resources: Any, driver_id: str | None, degraded: list[str]) -> dict[str, Any] | None:
+async def load_profile(profiles: ProfileStore, driver_id: str | None, degraded: list[str], timeout_s: float) -> dict[str, Any] | None:
     """The driver's stored profile, or None (noted in ``degraded``) when the store is down."""
     if driver_id is None:
         return None
     try:
-        return await bounded(resources.stores.profiles.get(driver_id), 2 * resources.settings.redis_timeout_s)
+        return await bounded(profiles.get(driver_id), timeout_s)
     except (EdgerouteError, OSError) as exc:
         degraded.append(f"driver profile unavailable ({type(exc).__name__}); the generic model was used")
         return None
@@ -160,7 +177,19 @@ def plan_message(vehicle_id: str, plan_id: int, reason: str, route: dict[str, An
 
 
 @router.post("/routes", response_model=RoutePublic, summary="Plan a route")
-async def create_route(body: RouteCreate, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
+async def create_route(
+    body: RouteCreate,
+    principal: VehicleAuth,
+    settings: SettingsDep,
+    network: NetworkDep,
+    planner: PlannerDep,
+    profiles: ProfilesDep,
+    trips: TripsDep,
+    live: LiveStateDep,
+    watcher: WatcherDep,
+    metrics: MetricsDep,
+    vehicles: VehiclesDep,
+) -> dict[str, Any]:
     """Plan a route from ``source`` to ``destination`` for a driver (optional) on the live state.
 
     A vehicle key bound to a driver plans for that driver (``driver_id`` defaults to it and may not
@@ -172,44 +201,54 @@ async def create_route(body: RouteCreate, principal: VehicleAuth, resources: Res
         if driver_id is not None and not principal.may_access_driver(driver_id):
             raise ProblemError(403, f"this vehicle key belongs to another driver than {driver_id!r}", slug="forbidden")
         driver_id = principal.driver_id
-    network = resources.network
     source, source_info = resolve_location(network, body.source)
     destination, destination_info = resolve_location(network, body.destination)
     degraded: list[str] = []
-    profile = await load_profile(resources, driver_id, degraded)
+    timeout = 2 * settings.redis_timeout_s
+    profile = await load_profile(profiles, driver_id, degraded, timeout)
     preference = effective_preference(profile)
-    view = resources.live.view()
+    view = live.view()
     if not view.live:
         degraded.append("no live state yet: free-flow travel times")
     # Inline on the event loop: a few milliseconds of CPU, less than a hop to a thread would cost.
-    plan = resources.planner.plan(
-        source, destination, view.snapshot, resources.watcher.current,
-        driver=preference, k=body.k, threshold=resources.settings.similarity_threshold, stale=view.stale,
+    plan = planner.plan(
+        source, destination, view.snapshot, watcher.current,
+        driver=preference, k=body.k, threshold=settings.similarity_threshold, stale=view.stale,
     )  # fmt: skip
     answer = route_public(plan, source_info, destination_info, view, degraded)
     if body.vehicle_id is not None:
-        answer["trip"] = await register_trip(resources, body.vehicle_id, driver_id, destination, plan, "initial", view, answer)
-    resources.metrics.model_selections.inc(f"{plan.model['id']}@{plan.model['version']}")
-    resources.metrics.route_latency.observe(time.perf_counter() - started)
+        answer["trip"] = await register_trip(
+            trips, vehicles, network, timeout, body.vehicle_id, driver_id, destination, plan, "initial", view, answer
+        )
+    metrics.model_selections.inc(f"{plan.model['id']}@{plan.model['version']}")
+    metrics.route_latency.observe(time.perf_counter() - started)
     return answer
 
 
 async def register_trip(
-    resources: Any, vehicle_id: str, driver_id: str | None, destination: int, plan: RoutePlan, reason: str, view: StateView, answer: dict[str, Any]
+    trips: TripStore,
+    vehicles: VehicleRuntime,
+    network: RoadNetwork,
+    timeout_s: float,
+    vehicle_id: str,
+    driver_id: str | None,
+    destination: int,
+    plan: RoutePlan,
+    reason: str,
+    view: StateView,
+    answer: dict[str, Any],
 ) -> dict[str, Any]:
     """Store the route as the vehicle's trip; ``registered`` is False when the store is down, or
     when a plan made meanwhile (another request for the vehicle) is its trip already."""
-    timeout = 2 * resources.settings.redis_timeout_s
-    trips = resources.stores.trips
     try:
-        plan_id = await bounded(trips.next_plan_id(vehicle_id), timeout)
-        trip = make_trip(vehicle_id, driver_id, destination, plan, plan_id, reason, resources.network, int(view.snapshot.seq))
-        stored = await bounded(trips.put(vehicle_id, trip), timeout)
+        plan_id = await bounded(trips.next_plan_id(vehicle_id), timeout_s)
+        trip = make_trip(vehicle_id, driver_id, destination, plan, plan_id, reason, network, int(view.snapshot.seq))
+        stored = await bounded(trips.put(vehicle_id, trip), timeout_s)
     except (EdgerouteError, OSError) as exc:
         answer["degraded"].append(f"trip not registered: the trip store did not answer ({type(exc).__name__})")
         return {"vehicle_id": vehicle_id, "plan_id": 0, "registered": False}
     if not stored:
         answer["degraded"].append(f"trip not registered: a newer plan than {plan_id} is the vehicle's trip (GET /v1/vehicles/{vehicle_id}/trip)")
         return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": False}
-    resources.vehicles.forget(vehicle_id)
+    vehicles.forget(vehicle_id)
     return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": True}

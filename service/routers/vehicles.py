@@ -41,11 +41,11 @@ from models.errors import EdgerouteError, RouteQueryError, TrajectoryError
 from models.network import RoadNetwork
 from service import replan
 from service.cancellation import raise_if_cancelling
-from service.deps import ResourcesDep, VehicleAuth, authenticate, resources_of
+from service.deps import PushDep, Resources, SettingsDep, TripsDep, VehicleAuth, VehiclesDep, authenticate, resources_of
 from service.errors import ProblemError, problem_body, status_of
 from service.routers.routes import bounded, effective_preference, junction_location, make_trip, plan_message, route_public
 from service.schemas import ID_PATTERN, XY, LonLat, TelemetryCreate, TelemetryPublic
-from service.stores.base import SubscriptionDroppedError
+from service.stores.base import SubscriptionDroppedError, TripStore
 
 log = logging.getLogger("edgeroute.service.vehicles")
 
@@ -101,6 +101,14 @@ class EdgeLocator:
         return best, best_d
 
 
+async def read_trip(trips: TripStore, vehicle_id: str, timeout_s: float) -> dict[str, Any]:
+    """The vehicle's stored trip; 404 problem when it has none."""
+    trip = await bounded(trips.get(vehicle_id), timeout_s)
+    if trip is None:
+        raise ProblemError(404, f"vehicle {vehicle_id!r} has no trip; POST /v1/routes with its vehicle_id first", slug="no-trip")
+    return trip
+
+
 @dataclass
 class _VehicleState:
     """What this worker remembers about a vehicle between telemetry samples of one plan."""
@@ -118,7 +126,7 @@ class _VehicleState:
 class VehicleRuntime:
     """Telemetry handling, re-plan triggers and the per-snapshot ETA check of this worker."""
 
-    def __init__(self, resources: Callable[[], Any]) -> None:
+    def __init__(self, resources: Callable[[], Resources]) -> None:
         self._resources = resources
         self._states: OrderedDict[str, _VehicleState] = OrderedDict()  # least recently used first
         self._streams: dict[str, int] = {}
@@ -181,10 +189,7 @@ class VehicleRuntime:
 
     async def _trip(self, vehicle_id: str) -> dict[str, Any]:
         resources = self._resources()
-        trip = await bounded(resources.stores.trips.get(vehicle_id), 2 * resources.settings.redis_timeout_s)
-        if trip is None:
-            raise ProblemError(404, f"vehicle {vehicle_id!r} has no trip; POST /v1/routes with its vehicle_id first", slug="no-trip")
-        return trip
+        return await read_trip(resources.stores.trips, vehicle_id, 2 * resources.settings.redis_timeout_s)
 
     def _state(self, vehicle_id: str, trip: dict[str, Any]) -> _VehicleState:
         state = self._states.get(vehicle_id)
@@ -355,7 +360,7 @@ class VehicleRuntime:
                         continue  # no trip, or planned on this snapshot already (maybe by another worker)
                     state = self._state(vehicle_id, trip)
                     edges = list(trip["edges"])
-                    current = state.last_edge if state.last_edge in edges else edges[0]
+                    current = state.last_edge if state.last_edge is not None and state.last_edge in edges else edges[0]
                     position = edges.index(current, min(state.position, len(edges) - 1)) if current in edges[state.position :] else edges.index(current)
                     remaining = edges[position:]
                     if len(remaining) < 2 or not self._eta_due(trip, state, remaining, view):
@@ -388,18 +393,18 @@ class VehicleRuntime:
 
 
 @router.post("/vehicles/{vehicle_id}/telemetry", response_model=TelemetryPublic, summary="Report one telemetry sample")
-async def post_telemetry(vehicle_id: VehicleIdPath, body: TelemetryCreate, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
+async def post_telemetry(vehicle_id: VehicleIdPath, body: TelemetryCreate, principal: VehicleAuth, vehicles: VehiclesDep) -> dict[str, Any]:
     """Runs the re-plan triggers; a re-plan is returned here and pushed to the vehicle's streams."""
-    return await resources.vehicles.telemetry(vehicle_id, body)
+    return await vehicles.telemetry(vehicle_id, body)
 
 
 @router.get("/vehicles/{vehicle_id}/trip", summary="The vehicle's current trip (its latest plan)")
-async def get_trip(vehicle_id: VehicleIdPath, principal: VehicleAuth, resources: ResourcesDep) -> dict[str, Any]:
+async def get_trip(vehicle_id: VehicleIdPath, principal: VehicleAuth, trips: TripsDep, settings: SettingsDep) -> dict[str, Any]:
     """The stored trip: destination, route edges and their planned times, plan id and reason.
 
     A vehicle that reconnects reads this to learn the plan it may have missed.
     """
-    return await resources.vehicles._trip(vehicle_id)
+    return await read_trip(trips, vehicle_id, 2 * settings.redis_timeout_s)
 
 
 def _sse(message: dict[str, Any]) -> str:
@@ -413,11 +418,11 @@ def _sse(message: dict[str, Any]) -> str:
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}},
 )
-async def vehicle_events(vehicle_id: VehicleIdPath, request: Request, principal: VehicleAuth, resources: ResourcesDep) -> StreamingResponse:
+async def vehicle_events(
+    vehicle_id: VehicleIdPath, request: Request, principal: VehicleAuth, settings: SettingsDep, push: PushDep, runtime: VehiclesDep
+) -> StreamingResponse:
     """Each plan is one ``event: plan`` whose ``data`` is a PlanPublic; comments keep the stream alive."""
-    push = resources.stores.push
-    runtime: VehicleRuntime = resources.vehicles
-    keepalive = resources.settings.sse_keepalive_s
+    keepalive = settings.sse_keepalive_s
 
     async def stream() -> Any:
         # Subscribed here, not in the handler: only a generator that has started runs its
@@ -462,6 +467,9 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
     Every message up is answered with ``{"type": "telemetry", ...}`` (TelemetryPublic without
     the plan) or ``{"type": "error", "problem": {...}}``; plans arrive as ``{"type": "plan", ...}``.
     """
+    # The whole bundle, read here rather than through dependencies: a missing bundle or a bad key
+    # must close the socket with 1008 before it is accepted, not raise, and the connection then
+    # uses the settings, the push hub and the vehicle runtime for as long as it is open.
     try:
         resources = resources_of(websocket)
         authenticate(websocket, resources.keys)

@@ -4,6 +4,11 @@ Every API test runs against both store implementations (``store`` is parametrise
 stores, and Redis through the ``redis_url`` fixture, each test in its own namespace). The app runs
 without the in-process SUMO bridge; tests feed ``LiveState`` synthetic snapshots instead, so they
 stay fast. ``test_api_embedded.py`` starts the real embedded mode once.
+
+A test that needs a part of the app to misbehave (a store that is down or hangs, a planner that
+fails) swaps it through FastAPI's dependency overrides, e.g.
+``api.app.dependency_overrides[get_trips] = provides(Patched(api.resources.stores.trips, get=hang))``:
+the handlers that take that part get the patched one, and the real part stays as it is.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import threading
 import time
 import uuid
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -25,6 +30,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from models.bundle import BundleManifest, TrainingSummary, save_bundle
@@ -152,11 +158,39 @@ def make_settings(scenario_dir: Path, bundles_dir: Path, redis_url: str | None, 
     return Settings(**fields)
 
 
+class Patched:
+    """A part of the app (a store, the planner, the watcher) with some attributes replaced; every
+    other attribute is the real part's. Served to the handlers with ``provides``."""
+
+    def __init__(self, part: Any, /, **replaced: Any) -> None:
+        self._part = part
+        self._replaced = replaced
+
+    def __getattr__(self, name: str) -> Any:
+        replaced = self.__dict__["_replaced"]
+        if name in replaced:
+            return replaced[name]
+        return getattr(self.__dict__["_part"], name)
+
+
+def provides(part: Any) -> Callable[[], Any]:
+    """A dependency that hands out ``part``: the value for ``app.dependency_overrides[get_x]``."""
+
+    async def provide() -> Any:
+        return part
+
+    return provide
+
+
 class Api:
     """A running app (lifespan entered) with helpers to feed it state."""
 
     def __init__(self, client: TestClient) -> None:
         self.client = client
+
+    @property
+    def app(self) -> FastAPI:
+        return self.client.app  # type: ignore[return-value]
 
     @property
     def resources(self) -> Any:

@@ -8,16 +8,19 @@ from collections.abc import Iterator
 from typing import Any
 
 from models.snapshot import Snapshot
+from service.deps import get_planner
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
     UNBOUND,
     Api,
+    Patched,
     api,
     api_factory,
     assert_problem,
     bundles,
     network,
+    provides,
     route_body,
     shipped_dir,
     start_trip,
@@ -60,11 +63,11 @@ def test_problem_json_for_404_405_422(api: Api) -> None:
     assert_problem(api.client.post("/v1/routes", json=[], headers=OPERATOR), 422)
 
 
-def test_unexpected_errors_are_a_generic_500_without_traceback(api: Api, monkeypatch: Any) -> None:
+def test_unexpected_errors_are_a_generic_500_without_traceback(api: Api) -> None:
     def broken(*args: Any, **kwargs: Any) -> None:
         raise RuntimeError("secret internal detail")
 
-    monkeypatch.setattr(api.resources.planner, "plan", broken)
+    api.app.dependency_overrides[get_planner] = provides(Patched(api.resources.planner, plan=broken))
     problem = assert_problem(api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR), 500)
     assert "secret" not in problem["detail"]
     assert_problem(api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR), 500)

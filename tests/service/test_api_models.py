@@ -7,15 +7,18 @@ import pickle
 import zipfile
 from typing import Any
 
+from service.deps import get_watcher
 from test_api_common import (  # noqa: F401  (fixtures)
     OPERATOR,
     UNBOUND,
     Api,
+    Patched,
     api,
     api_factory,
     assert_problem,
     bundles,
     network,
+    provides,
     replace_member,
     route_body,
     shipped_dir,
@@ -128,18 +131,15 @@ def test_an_upload_whose_activation_fails_is_not_kept(api: Api, bundles: Any, tm
     assert retry.status_code == 201, retry.text
 
 
-def test_an_upload_activated_in_the_registry_is_kept_when_only_the_refresh_fails(api: Api, bundles: Any, monkeypatch: Any) -> None:
+def test_an_upload_activated_in_the_registry_is_kept_when_only_the_refresh_fails(api: Api, bundles: Any) -> None:
     from service.stores.base import StoreUnavailableError
-
-    watcher = api.resources.watcher
-    real_refresh = watcher.refresh
 
     async def refresh_fails() -> None:
         raise StoreUnavailableError("redis went away after the swap")
 
-    monkeypatch.setattr(watcher, "refresh", refresh_fails)
+    api.app.dependency_overrides[get_watcher] = provides(Patched(api.resources.watcher, refresh=refresh_fails))
     assert_problem(api.client.post("/v1/models?activate=true", content=bundles.preference_a, headers=OPERATOR), 503)
-    monkeypatch.setattr(watcher, "refresh", real_refresh)
+    del api.app.dependency_overrides[get_watcher]
     # The swap went through, so other workers serve it: deleting it would leave dpm-a with nothing active.
     assert api.client.get("/v1/models/dpm-a", headers=OPERATOR).json()["active_version"] == 1
 

@@ -7,17 +7,20 @@ from typing import Any
 import numpy as np
 
 from models.snapshot import Snapshot
+from service.deps import get_profiles, get_trips
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
     PREFERENCE_A,
     UNBOUND,
     Api,
+    Patched,
     api,
     api_factory,
     assert_problem,
     bundles,
     network,
+    provides,
     route_body,
     shipped_dir,
     store,
@@ -146,15 +149,15 @@ def test_no_active_model_is_503_and_not_ready(api_factory: Any, tmp_path: Any) -
     assert ready["ready"] is False and any("no generic model" in r for r in ready["reasons"])
 
 
-def test_store_outage_still_answers_with_the_generic_model(api: Api, monkeypatch: Any) -> None:
+def test_store_outage_still_answers_with_the_generic_model(api: Api) -> None:
     from service.stores.base import StoreUnavailableError
 
     async def down(*args: Any, **kwargs: Any) -> None:
         raise StoreUnavailableError("redis is down")
 
     stores = api.resources.stores
-    monkeypatch.setattr(stores.profiles, "get", down)
-    monkeypatch.setattr(stores.trips, "next_plan_id", down)
+    api.app.dependency_overrides[get_profiles] = provides(Patched(stores.profiles, get=down))
+    api.app.dependency_overrides[get_trips] = provides(Patched(stores.trips, next_plan_id=down))
     api.resources.live.mark_unreachable("redis is down")
     answer = api.client.post("/v1/routes", json=route_body(api, driver_id="alice", vehicle_id="car-3"), headers=OPERATOR)
     assert answer.status_code == 200, answer.text
@@ -164,15 +167,15 @@ def test_store_outage_still_answers_with_the_generic_model(api: Api, monkeypatch
     assert any("profile" in d for d in body["degraded"]) and any("trip" in d for d in body["degraded"])
 
 
-def test_a_hanging_store_still_answers_with_the_generic_model(api: Api, monkeypatch: Any) -> None:
+def test_a_hanging_store_still_answers_with_the_generic_model(api: Api) -> None:
     import asyncio
 
     async def hang(*args: Any, **kwargs: Any) -> None:
         await asyncio.Event().wait()  # a Redis that never answers: only the service's bound ends the wait
 
     stores = api.resources.stores
-    monkeypatch.setattr(stores.profiles, "get", hang)
-    monkeypatch.setattr(stores.trips, "next_plan_id", hang)
+    api.app.dependency_overrides[get_profiles] = provides(Patched(stores.profiles, get=hang))
+    api.app.dependency_overrides[get_trips] = provides(Patched(stores.trips, next_plan_id=hang))
     answer = api.client.post("/v1/routes", json=route_body(api, driver_id="alice", vehicle_id="car-4"), headers=OPERATOR)
     assert answer.status_code == 200, answer.text
     body = answer.json()
