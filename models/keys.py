@@ -49,15 +49,14 @@ def profiles_key(namespace: str = DEFAULT_NAMESPACE) -> str:
     return f"{_service_prefix(namespace)}:profiles"
 
 
-def profile_job_field(job_id: str) -> str:
-    """Field of ``profiles_key`` holding one trajectory-profiling job's state as JSON.
+def job_key(job_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """String key holding one trajectory-profiling job's state as JSON, written with an expiry.
 
-    ``job:<id>``: driver ids cannot contain ':' (service.schemas.ID_PATTERN), so a job never
-    shares a field with a driver's profile. The memory profile store uses the same name.
+    One key per job, so that each record expires on its own (``SET ... EX``); a hash field cannot.
     """
-    if not job_id or any(c in job_id for c in ": \t\r\n"):
+    if not isinstance(job_id, str) or not job_id or any(c in job_id for c in ": \t\r\n"):
         raise ValueError(f"job id {job_id!r} must be non-empty and contain no ':' or whitespace")
-    return f"job:{job_id}"
+    return f"{_service_prefix(namespace)}:job:{job_id}"
 
 
 def trips_key(namespace: str = DEFAULT_NAMESPACE) -> str:

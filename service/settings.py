@@ -1,7 +1,7 @@
 """Every setting of the routing service, read once from the environment (prefix ``EDGEROUTE_``).
 
 ``REDIS_URL`` (no prefix, the usual name) switches the service from embedded mode (everything in
-this process, the SUMO bridge in a thread) to edge-node mode (state, profiles, bundles, trips and
+this process, the SUMO bridge in a thread) to edge-node mode (state, profiles, bundles, trips, jobs and
 push on Redis, a separate ``edgeroute bridge`` process, any number of workers).
 
 API keys come from comma-separated lists:
@@ -102,6 +102,12 @@ class Settings(BaseSettings):
     """Largest bundle or trajectory upload; bigger ones get 413."""
     async_upload_bytes: int = Field(default=1024 * 1024, ge=0)
     """Trajectory uploads larger than this are profiled in the background and answered 202 with a job."""
+    job_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
+    """How long a background job's record (status, and its report and profile once done) is kept
+    after its last change: a day is long enough for a client to come back and poll a finished job,
+    and short enough that the records of every upload do not pile up in the store. It should also
+    outlast the longest job, whose "running" record is not rewritten until it ends. Rounded up to
+    whole seconds (Redis ``EX``)."""
 
     stale_after_s: float = Field(default=10.0, gt=0, le=3600)
     """Live state older than this (wall clock) is stale: routes say so and /readyz is false."""

@@ -8,10 +8,12 @@ is one, else a complete derived one (see ``routes.effective_preference``).
 
 A trajectory upload is streamed to a temporary file as it arrives (the body-size middleware stops
 it at ``max_upload_bytes``). Up to ``async_upload_bytes`` it is profiled before the answer (201);
-above, the answer is 202 with a job to poll at ``GET /v1/jobs/{id}``. Jobs are kept in the profile
-store under ``models.keys.profile_job_field`` (``job:<id>``; driver ids cannot contain ':'), so any
-worker can answer the poll. A job that a shutdown cancels is recorded as failed (best effort), so a
-poll does not see it running forever.
+above, the answer is 202 with a job to poll at ``GET /v1/jobs/{id}``. Job states are kept in the
+job store (``Stores.jobs``; on Redis one key per job, ``models.keys.job_key``), so any worker can
+answer the poll, and every write of a job's state gives it ``Settings.job_ttl_s`` (a day by default)
+to live: a finished job stays pollable that long after it ended, then its record (report and
+profile included) is gone and a poll answers 404. A job that a shutdown cancels is recorded as
+failed (best effort), so a poll does not see it running forever.
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from fastapi import APIRouter, Path as PathParam, Request, Response
 from fastapi.responses import JSONResponse
 
 from models.errors import EdgerouteError
-from models.keys import profile_job_field
 from models.network import RoadNetwork
 from models.preferences import PreferenceVector
 from models.profiling import profile_trajectory_file
@@ -74,10 +75,6 @@ def profile_public(driver_id: str, record: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def job_key(job_id: str) -> str:
-    return profile_job_field(job_id)
-
-
 def _profile(path: Path, network: RoadNetwork) -> tuple[dict[str, Any], dict[str, Any]]:
     profile, report = profile_trajectory_file(path, network)
     return profile.to_dict(), report.to_dict()
@@ -91,12 +88,18 @@ async def _store_derived(profiles: ProfileStore, driver_id: str, derived: dict[s
 
 
 class JobRunner:
-    """Background trajectory profiling of this worker; job states live in the profile store."""
+    """Background trajectory profiling of this worker; job states live in the job store, each
+    write with the ``job_ttl_s`` setting as its lifetime."""
 
     def __init__(self, resources_ref: Callable[[], Resources]) -> None:
         self._resources = resources_ref
         # Each running job with what close() needs if it cancels it: the record and the upload.
         self._tasks: dict[asyncio.Task[None], tuple[dict[str, Any], Path]] = {}
+
+    async def _record(self, job: dict[str, Any]) -> None:
+        """Write ``job`` (its whole state) to the job store, to expire ``job_ttl_s`` from now."""
+        resources = self._resources()
+        await resources.stores.jobs.put(job["job_id"], job, resources.settings.job_ttl_s)
 
     async def submit(self, driver_id: str, path: Path) -> dict[str, Any]:
         """Record a pending job for the upload at ``path`` and start it; the job owns the file.
@@ -106,7 +109,7 @@ class JobRunner:
         """
         job: dict[str, Any] = {"job_id": uuid.uuid4().hex, "driver_id": driver_id, "status": "pending", "created_at": time.time()}
         try:
-            await self._resources().stores.profiles.put(job_key(job["job_id"]), job)
+            await self._record(job)
             task = asyncio.create_task(self._run(job, path), name=f"profile-{job['job_id']}")
         except BaseException:
             path.unlink(missing_ok=True)
@@ -119,11 +122,11 @@ class JobRunner:
         resources = self._resources()
         profiles = resources.stores.profiles
         try:
-            await profiles.put(job_key(job["job_id"]), {**job, "status": "running"})
+            await self._record({**job, "status": "running"})
             derived, report = await asyncio.to_thread(_profile, path, resources.network)
             record = await _store_derived(profiles, job["driver_id"], derived, report)
             done = {**job, "status": "done", "finished_at": time.time(), "report": report, "profile": profile_public(job["driver_id"], record)}
-            await profiles.put(job_key(job["job_id"]), done)
+            await self._record(done)
         except asyncio.CancelledError:
             raise
         except Exception as exc:
@@ -131,14 +134,14 @@ class JobRunner:
             if not isinstance(exc, EdgerouteError):
                 log.exception("trajectory job %s failed", job["job_id"])
             try:
-                await profiles.put(job_key(job["job_id"]), {**job, "status": "failed", "finished_at": time.time(), "error": message})
+                await self._record({**job, "status": "failed", "finished_at": time.time(), "error": message})
             except Exception:
                 log.exception("could not record the failure of trajectory job %s", job["job_id"])
         finally:
             path.unlink(missing_ok=True)
 
     async def get(self, job_id: str) -> dict[str, Any] | None:
-        return await self._resources().stores.profiles.get(job_key(job_id))
+        return await self._resources().stores.jobs.get(job_id)
 
     async def close(self) -> None:
         """Cancel the running jobs; record each as failed and remove its upload."""
@@ -156,7 +159,7 @@ class JobRunner:
             path.unlink(missing_ok=True)
             failed = {**job, "status": "failed", "finished_at": time.time(), "error": "the server shut down before this job finished; upload the file again"}
             try:
-                await bounded(resources.stores.profiles.put(job_key(job["job_id"]), failed), 2 * resources.settings.redis_timeout_s)
+                await bounded(self._record(failed), 2 * resources.settings.redis_timeout_s)
             except Exception as exc:  # best effort: the stores may be the reason for the shutdown
                 log.warning("could not record trajectory job %s as cancelled: %s", job["job_id"], exc)
 

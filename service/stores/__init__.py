@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from models.keys import profiles_key
-from service.stores.base import BundleRegistry, ProfileStore, PushHub, StoreUnavailableError, TripStore
+from service.stores.base import BundleRegistry, JobStore, ProfileStore, PushHub, StoreUnavailableError, TripStore
 from service.stores.memory import (
     DEFAULT_PUSH_QUEUE_SIZE,
     MemoryBundleRegistry,
+    MemoryJobStore,
     MemoryProfileStore,
     MemoryPushHub,
     MemoryTripStore,
@@ -29,12 +30,14 @@ async def _nothing() -> None:
 
 @dataclass
 class Stores:
-    """The four stores of one process, opened together and closed together."""
+    """The five stores of one process, opened together and closed together."""
 
     profiles: ProfileStore
     registry: BundleRegistry
     trips: TripStore
     push: PushHub
+    jobs: JobStore
+    """Background jobs' states, each expiring (``Settings.job_ttl_s``); nothing of its own to close."""
     backend: Literal["memory", "redis"]
     """Which implementation these are (for /readyz and logs)."""
     _close: Callable[[], Awaitable[None]] = field(default=_nothing, repr=False)
@@ -75,12 +78,13 @@ async def open_stores(
         push = MemoryPushHub(queue_size=push_queue_size)
         return Stores(
             profiles=MemoryProfileStore(), registry=MemoryBundleRegistry(), trips=MemoryTripStore(),
-            push=push, backend="memory", _close=push.close,
+            push=push, jobs=MemoryJobStore(), backend="memory", _close=push.close,
         )
 
     # Imported here so that embedded mode never loads the Redis client.
     from service.stores.redis import (
         RedisBundleRegistry,
+        RedisJobStore,
         RedisProfileStore,
         RedisPushHub,
         RedisTripStore,
@@ -108,5 +112,5 @@ async def open_stores(
 
     return Stores(
         profiles=RedisProfileStore(backend), registry=RedisBundleRegistry(backend), trips=RedisTripStore(backend),
-        push=redis_push, backend="redis", _close=close, _ping=ping,
+        push=redis_push, jobs=RedisJobStore(backend), backend="redis", _close=close, _ping=ping,
     )

@@ -74,6 +74,26 @@ def check_id(value: str, what: str) -> str:
     return value
 
 
+def check_job_id(job_id: str) -> str:
+    """``job_id`` when it is a non-empty string without ':' or whitespace (``models.keys.job_key``'s rule)."""
+    check_id(job_id, "job id")
+    if any(c in job_id for c in ": \t\r\n"):
+        raise ValueError(f"job id {job_id!r} must be non-empty and contain no ':' or whitespace")
+    return job_id
+
+
+def job_ttl_seconds(ttl_s: float) -> int:
+    """The lifetime both job stores give a record: ``ttl_s`` rounded up to whole seconds.
+
+    Redis's ``SET ... EX`` takes whole seconds; rounding up (never down) means a record is never
+    gone before ``ttl_s``, and the memory store rounds the same way so both expire alike.
+    ValueError unless ``ttl_s`` is a finite number > 0.
+    """
+    if isinstance(ttl_s, bool) or not isinstance(ttl_s, (int, float)) or not math.isfinite(ttl_s) or ttl_s <= 0:
+        raise ValueError(f"job ttl must be a finite number of seconds > 0, got {ttl_s!r}")
+    return math.ceil(ttl_s)
+
+
 class ProfileStore(Protocol):
     """Driver profiles: an explicit preference vector and/or one derived from trajectories."""
 
@@ -225,6 +245,23 @@ class TripStore(Protocol):
 
     async def next_plan_id(self, vehicle_id: str) -> int:
         """A strictly increasing plan id per vehicle (survives across workers)."""
+        ...
+
+
+class JobStore(Protocol):
+    """States of background jobs (trajectory profiling), each kept for a limited time.
+
+    A record is the job's whole state (status, times, and its result or error); each ``put``
+    replaces it and starts its lifetime again (``ttl_s``, rounded up to whole seconds, see
+    ``job_ttl_seconds``). Once that has passed ``get`` returns None, as for an id never stored,
+    and the record's memory is freed (Redis expires the key; the memory store prunes on put).
+    ValueError for a job id that is empty or has ':' or whitespace, or a ttl that is not > 0.
+    """
+
+    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None: ...
+
+    async def get(self, job_id: str) -> dict[str, Any] | None:
+        """The job's record; None once it expired, or when the id is unknown."""
         ...
 
 

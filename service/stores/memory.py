@@ -13,8 +13,10 @@ whose queue is full.
 from __future__ import annotations
 
 import asyncio
+import heapq
 import json
-from collections.abc import AsyncIterator
+import time
+from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from service.stores.base import (
@@ -23,7 +25,9 @@ from service.stores.base import (
     SubscriptionDroppedError,
     UnknownBundleError,
     check_id,
+    check_job_id,
     encode_json,
+    job_ttl_seconds,
     trip_plan_id,
 )
 
@@ -88,6 +92,49 @@ class MemoryTripStore:
         plan_id = self._plan_ids.get(vehicle_id, 0) + 1
         self._plan_ids[vehicle_id] = plan_id
         return plan_id
+
+
+class MemoryJobStore:
+    """Job records in a dict of (JSON, expiry time), with a heap of expiries for pruning.
+
+    Times come from ``clock`` (``time.monotonic`` unless a test passes its own), so expiry does
+    not follow changes of the wall clock. ``get`` hides an expired record at once; ``put`` frees
+    every record that has expired, popping the heap only as far as the first one still alive, so
+    a put costs O(log n) however many jobs are kept. A replaced record leaves its old heap entry
+    behind, which is skipped (its expiry is not the record's) when it comes up.
+    """
+
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._jobs: dict[str, tuple[str, float]] = {}  # job id -> (record JSON, expiry on the clock)
+        self._expiries: list[tuple[float, str]] = []  # heap of (expiry, job id), stale entries included
+
+    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
+        check_job_id(job_id)
+        lifetime = job_ttl_seconds(ttl_s)
+        text = encode_json(record, f"record of job {job_id!r}")
+        now = self._clock()
+        self._prune(now)
+        expiry = now + lifetime
+        self._jobs[job_id] = (text, expiry)
+        heapq.heappush(self._expiries, (expiry, job_id))
+
+    async def get(self, job_id: str) -> dict[str, Any] | None:
+        entry = self._jobs.get(check_job_id(job_id))
+        if entry is None or entry[1] <= self._clock():
+            return None
+        return json.loads(entry[0])
+
+    def __len__(self) -> int:
+        """Records held, the expired ones not yet pruned included (for tests)."""
+        return len(self._jobs)
+
+    def _prune(self, now: float) -> None:
+        while self._expiries and self._expiries[0][0] <= now:
+            expiry, job_id = heapq.heappop(self._expiries)
+            entry = self._jobs.get(job_id)
+            if entry is not None and entry[1] == expiry:
+                del self._jobs[job_id]
 
 
 class MemoryBundleRegistry:

@@ -14,7 +14,8 @@ the bundle registry is a few hashes (records, archives, active, previous), a sor
 versions per id and a generation counter. Every registry change is one Lua
 script that makes the change, INCRs the generation and PUBLISHes it on the registry channel, so
 a change, its generation and its announcement cannot be separated. Scripts also make each
-change safe to retry: re-running one whose reply was lost finds its own work done.
+change safe to retry: re-running one whose reply was lost finds its own work done. Each
+background job is a string key of its own, written with ``SET ... EX`` so that Redis expires it.
 
 Push: each worker PSUBSCRIBEs once to the pattern of all vehicles' push channels and fans
 messages out to its local subscribers through ``LocalFanout`` (bounded queues; a slow one is
@@ -46,6 +47,7 @@ from models.keys import (
     bundle_previous_key,
     bundle_records_key,
     bundle_versions_key,
+    job_key,
     plan_ids_key,
     profiles_key,
     push_channel,
@@ -60,7 +62,9 @@ from service.stores.base import (
     StoreUnavailableError,
     UnknownBundleError,
     check_id,
+    check_job_id,
     encode_json,
+    job_ttl_seconds,
     trip_plan_id,
 )
 from service.stores.memory import DEFAULT_PUSH_QUEUE_SIZE, LocalFanoutHub, check_poll
@@ -212,6 +216,27 @@ class RedisTripStore:
         return int(await self._backend.call(
             self._backend.client.hincrby(self._plan_ids_key, check_id(vehicle_id, "vehicle id"), 1)
         ))
+
+
+class RedisJobStore:
+    """Job records, one string key per job (JSON), each written with its expiry (``SET ... EX``)."""
+
+    def __init__(self, backend: RedisBackend) -> None:
+        self._backend = backend
+
+    def _key(self, job_id: str) -> str:
+        return job_key(check_job_id(job_id), self._backend.namespace)
+
+    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
+        key = self._key(job_id)
+        lifetime = job_ttl_seconds(ttl_s)
+        text = encode_json(record, f"record of job {job_id!r}")
+        # One command: the value and its expiry land together, and a retried SET just writes them again.
+        await self._backend.call(self._backend.client.set(key, text, ex=lifetime))
+
+    async def get(self, job_id: str) -> dict[str, Any] | None:
+        text = await self._backend.call(self._backend.client.get(self._key(job_id)))
+        return None if text is None else json.loads(text)
 
 
 # KEYS: records, archives, versions, generation. ARGV: ref, record JSON, archive, version, channel.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import pytest
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -15,6 +16,7 @@ from test_api_common import (  # noqa: F401  (fixtures)
     api_factory,
     assert_problem,
     bundles,
+    clean_env,
     jsonl,
     network,
     route_body,
@@ -105,6 +107,16 @@ def test_bad_trajectory_is_a_problem_and_stores_nothing(api: Api) -> None:
     assert_problem(api.client.get("/v1/drivers/alice/preferences", headers=ALICE), 404)
 
 
+def poll_until_finished(api: Api, location: str, timeout: float = 30.0) -> dict[str, Any]:
+    """The job at ``location`` once it is done or failed (or as it is when ``timeout`` ran out)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        polled = api.client.get(location, headers=ALICE).json()
+        if polled["status"] in ("done", "failed") or time.monotonic() > deadline:
+            return polled
+        time.sleep(0.1)
+
+
 def test_large_jsonl_upload_answers_with_a_job(api: Api) -> None:
     rows = history_rows(api, trips=40)
     payload = jsonl(rows)
@@ -113,17 +125,58 @@ def test_large_jsonl_upload_answers_with_a_job(api: Api) -> None:
     assert response.status_code == 202, response.text
     job = response.json()
     assert response.headers["location"] == f"/v1/jobs/{job['job_id']}" and job["status"] == "pending"
-    deadline = time.monotonic() + 30
-    while True:
-        polled = api.client.get(response.headers["location"], headers=ALICE).json()
-        if polled["status"] in ("done", "failed") or time.monotonic() > deadline:
-            break
-        time.sleep(0.1)
+    polled = poll_until_finished(api, response.headers["location"])
     assert polled["status"] == "done", polled
     assert polled["report"]["total_rows"] == len(rows) and polled["report"]["format"] == "jsonl"
     assert api.client.get("/v1/drivers/alice/preferences", headers=ALICE).json()["derived"]["records"] == len(rows)
     assert_problem(api.client.get(response.headers["location"], headers=UNBOUND), 403)
     assert_problem(api.client.get("/v1/jobs/" + "0" * 32, headers=ALICE), 404)
+
+
+def test_a_finished_job_stays_pollable_and_each_of_its_states_is_written_with_the_job_ttl(
+    api_factory: Any, store: str | None, monkeypatch: Any
+) -> None:
+    api = api_factory(job_ttl_s=3_600)
+    jobs = api.resources.stores.jobs
+    real_put = jobs.put
+    written: list[tuple[str, str, float]] = []
+
+    async def put(job_id: str, record: dict[str, Any], ttl_s: float) -> None:
+        written.append((job_id, record["status"], ttl_s))
+        await real_put(job_id, record, ttl_s)
+
+    monkeypatch.setattr(jobs, "put", put)
+    payload = jsonl(history_rows(api, trips=40))
+    response = api.client.post("/v1/drivers/alice/trajectories", content=payload, headers={**ALICE, "content-type": "application/x-ndjson"})
+    assert response.status_code == 202, response.text
+    job_id, location = response.json()["job_id"], response.headers["location"]
+    finished = poll_until_finished(api, location)
+    assert finished["status"] == "done", finished
+    assert written == [(job_id, "pending", 3_600), (job_id, "running", 3_600), (job_id, "done", 3_600)]
+    # Polled again (and by an operator), the finished job answers the same record.
+    for headers in (ALICE, OPERATOR):
+        again = api.client.get(location, headers=headers)
+        assert again.status_code == 200 and again.json() == finished
+    if store is not None:  # on Redis, the job's own key carries the expiry
+        import redis
+
+        from models.keys import job_key
+
+        client = redis.Redis.from_url(store)
+        try:
+            ttl = client.ttl(job_key(job_id, api.resources.settings.state_namespace))
+        finally:
+            client.close()
+        assert 3_000 < ttl <= 3_600, ttl
+
+
+def test_the_job_ttl_setting_is_bounded(clean_env: Any) -> None:
+    from service.settings import Settings
+
+    assert Settings.model_fields["job_ttl_s"].default == 86_400
+    for bad in (0, 59, 31 * 86_400):
+        with pytest.raises(ValueError, match="job_ttl_s"):
+            Settings(job_ttl_s=bad)
 
 
 def test_a_job_that_cannot_be_recorded_leaves_no_upload_behind(api: Api, monkeypatch: Any, tmp_path: Any) -> None:
@@ -132,12 +185,12 @@ def test_a_job_that_cannot_be_recorded_leaves_no_upload_behind(api: Api, monkeyp
     from service.stores.base import StoreUnavailableError
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the upload is spooled
-    profiles = api.resources.stores.profiles
+    jobs = api.resources.stores.jobs
 
     async def down(*args: Any, **kwargs: Any) -> None:
         raise StoreUnavailableError("redis is down")
 
-    monkeypatch.setattr(profiles, "put", down)
+    monkeypatch.setattr(jobs, "put", down)
     payload = jsonl(history_rows(api, trips=40))
     assert len(payload) > api.resources.settings.async_upload_bytes  # a background job
     problem = assert_problem(api.client.post("/v1/drivers/alice/trajectories", content=payload, headers={**ALICE, "content-type": "application/x-ndjson"}), 503)

@@ -15,16 +15,18 @@ from typing import Any
 
 import pytest
 
-from models.keys import profile_job_field, push_channel, push_channel_pattern, vehicle_of_push_channel
+from models.keys import job_key, profiles_key, push_channel, push_channel_pattern, vehicle_of_push_channel
 from service.stores import Stores, open_stores
 from service.stores.base import (
     BundleConflictError,
     BundleRecord,
     BundleRegistry,
+    JobStore,
     StoreUnavailableError,
     SubscriptionDroppedError,
     UnknownBundleError,
 )
+from service.stores.memory import MemoryJobStore
 from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port
 
@@ -173,6 +175,113 @@ async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: Op
     assert (await worker_a.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
     assert (await worker_b.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
     assert outcomes[order.index(9)] is True
+
+
+# ---- jobs ---------------------------------------------------------------------------------------
+
+Elapse = Callable[[float], Awaitable[None]]
+
+
+@pytest.fixture
+async def jobs_and_elapse(stores: Stores) -> tuple[JobStore, Elapse]:
+    """This backend's job store and a way to let time pass for it: the memory store on a clock the
+    test advances, Redis on its own clock (a real wait, as its expiry is the server's)."""
+    if stores.backend == "memory":
+        now = [1_000.0]
+
+        async def advance(seconds: float) -> None:
+            now[0] += seconds
+
+        return MemoryJobStore(clock=lambda: now[0]), advance
+    return stores.jobs, asyncio.sleep
+
+
+JOB_ID = "0123456789abcdef0123456789abcdef"
+DAY_S = 86_400.0
+
+
+async def test_job_round_trip_copy_overwrite_and_unknown_ids(stores: Stores) -> None:
+    jobs = stores.jobs
+    assert await jobs.get(JOB_ID) is None
+    pending = {"job_id": JOB_ID, "driver_id": "alice", "status": "pending", "created_at": 1_700_000_000.5}
+    await jobs.put(JOB_ID, pending, DAY_S)
+    stored = await jobs.get(JOB_ID)
+    assert stored == pending
+    stored["status"] = "mutated"  # a returned dict is the caller's own copy
+    assert await jobs.get(JOB_ID) == pending
+
+    done = {**pending, "status": "done", "report": {"total_rows": 3}, "profile": {"derived": {"records": 3}}}
+    await jobs.put(JOB_ID, done, DAY_S)
+    assert await jobs.get(JOB_ID) == done
+    assert await jobs.get("f" * 32) is None
+    # Jobs are not profiles: a driver named like a job id has no job, and the reverse.
+    assert await stores.profiles.get(JOB_ID) is None
+
+
+async def test_job_records_expire_after_their_ttl(jobs_and_elapse: tuple[JobStore, Elapse]) -> None:
+    jobs, elapse = jobs_and_elapse
+    short, long = "a" * 32, "b" * 32
+    await jobs.put(short, {"status": "done"}, 1)
+    await jobs.put(long, {"status": "running"}, DAY_S)
+    assert await jobs.get(short) == {"status": "done"}
+    await elapse(1.2)
+    assert await jobs.get(short) is None  # gone, like an id never stored
+    assert await jobs.get(long) == {"status": "running"}
+    # A new write of an expired job stores it again, with a lifetime of its own.
+    await jobs.put(short, {"status": "failed"}, DAY_S)
+    assert await jobs.get(short) == {"status": "failed"}
+
+
+async def test_bad_job_ids_ttls_and_records_are_refused_and_nothing_is_stored(stores: Stores) -> None:
+    jobs = stores.jobs
+    for bad in ("", "a:b", "a b", "a\tb", "a\n"):
+        with pytest.raises(ValueError, match="job id"):
+            await jobs.put(bad, {"status": "pending"}, DAY_S)
+        with pytest.raises(ValueError, match="job id"):
+            await jobs.get(bad)
+    for ttl in (0, -1.0, float("nan"), float("inf"), True):
+        with pytest.raises(ValueError, match="job ttl"):
+            await jobs.put(JOB_ID, {"status": "pending"}, ttl)
+    with pytest.raises(ValueError, match=f"record of job '{JOB_ID}'.*strict JSON"):
+        await jobs.put(JOB_ID, {"created_at": float("nan")}, DAY_S)
+    assert await jobs.get(JOB_ID) is None
+
+
+async def test_memory_job_store_rounds_ttls_up_and_prunes_expired_records_on_put() -> None:
+    now = [0.0]
+    jobs = MemoryJobStore(clock=lambda: now[0])
+    for n in range(50):
+        await jobs.put(f"old{n}", {"n": n}, 1)
+    await jobs.put("fraction", {"n": -1}, 0.2)  # whole seconds, rounded up, as on Redis (EX)
+    await jobs.put("kept", {"n": 1}, 1)
+    await jobs.put("kept", {"n": 2}, 10)  # the rewrite's lifetime counts, not the first one's
+    now[0] = 0.5
+    assert await jobs.get("fraction") == {"n": -1}
+    now[0] = 1.0
+    assert await jobs.get("fraction") is None and await jobs.get("old0") is None
+    assert len(jobs) == 52  # hidden at once, freed on the next put
+    await jobs.put("new", {"n": 3}, 1)
+    assert len(jobs) == 2
+    assert await jobs.get("kept") == {"n": 2} and await jobs.get("new") == {"n": 3}
+    now[0] = 10.0
+    await jobs.put("newer", {"n": 4}, 1)
+    assert len(jobs) == 1 and await jobs.get("kept") is None
+
+
+@pytest.mark.redis
+async def test_redis_keeps_each_job_in_a_key_of_its_own_with_its_expiry(redis_url: str) -> None:
+    import redis.asyncio as aioredis
+
+    namespace = fresh_namespace()
+    client = aioredis.Redis.from_url(redis_url)
+    try:
+        async with await open_stores(redis_url, namespace=namespace, timeout_s=TIMEOUT_S) as stores:
+            await stores.jobs.put(JOB_ID, {"status": "pending"}, 3_600.5)
+            ttl = await client.ttl(job_key(JOB_ID, namespace))
+            assert 3_590 < ttl <= 3_601  # rounded up to whole seconds
+            assert await client.exists(profiles_key(namespace)) == 0  # nothing in the profile hash
+    finally:
+        await client.aclose()
 
 
 # ---- bundle registry ----------------------------------------------------------------------------
@@ -440,11 +549,14 @@ def test_push_channel_names_round_trip_and_patterns_escape_globs() -> None:
         vehicle_of_push_channel(channel, "other")
 
 
-def test_job_fields_of_the_profile_hash_cannot_collide_with_drivers() -> None:
-    assert profile_job_field("0123abcd") == "job:0123abcd"
-    for bad in ("", "a:b", "a b"):
+def test_job_keys_are_one_per_job_in_the_namespace() -> None:
+    assert job_key("0123abcd", "ns") == "edgeroute:ns:job:0123abcd"
+    assert job_key("0123abcd", "ns") != job_key("0123abcd", "other")
+    for bad in ("", "a:b", "a b", "a\n"):
         with pytest.raises(ValueError, match="job id"):
-            profile_job_field(bad)
+            job_key(bad, "ns")
+    with pytest.raises(ValueError, match="bus namespace"):
+        job_key("0123abcd", "a:b")
 
 
 @pytest.mark.redis
