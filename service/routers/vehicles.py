@@ -8,8 +8,9 @@ it through the push hub, which reaches the vehicle's WebSocket and SSE connectio
 
 Per-vehicle behaviour estimates live in the worker that receives the telemetry; a vehicle on a
 WebSocket stays on one worker, so its window is complete. A vehicle's state is dropped when it
-arrives or starts a new trip, and at most ``MAX_VEHICLE_STATES`` are kept (least recently used
-go first), so vehicles that simply stop reporting cannot grow a worker's memory without bound.
+arrives (only its plan id and the fact that it arrived stay) or starts a new trip, and at most
+``MAX_VEHICLE_STATES`` are kept (the least recently used that are not streaming go first), so
+vehicles that simply stop reporting cannot grow a worker's memory without bound.
 
 Slow consumers: each connection reads a bounded subscription; one that falls behind is dropped by
 the hub, and a WebSocket send that takes longer than ``push_send_timeout_s`` closes the socket.
@@ -121,6 +122,8 @@ class _VehicleState:
     position: int = 0
     last_edge: str | None = None
     last_eta_replan: float = 0.0
+    arrived: bool = False
+    """The vehicle reached the end of this plan: nothing is left to re-plan until a new one."""
 
 
 class VehicleRuntime:
@@ -161,8 +164,9 @@ class VehicleRuntime:
 
     @property
     def tracked(self) -> list[str]:
-        """Vehicles whose state this worker keeps (at most MAX_VEHICLE_STATES), least recently used first."""
-        return list(self._states)
+        """Vehicles on a trip whose state this worker keeps, least recently used first (arrived ones,
+        which keep only their plan id, are left out; all count towards MAX_VEHICLE_STATES)."""
+        return [v for v, state in self._states.items() if not state.arrived]
 
     @property
     def locked(self) -> list[str]:
@@ -203,9 +207,21 @@ class VehicleRuntime:
                 state.estimator, state.profile, state.profile_loaded = previous.estimator, previous.profile, previous.profile_loaded
                 state.diverging, state.last_eta_replan = previous.diverging, previous.last_eta_replan
             self._states[vehicle_id] = state
-            while len(self._states) > MAX_VEHICLE_STATES:
-                self._states.popitem(last=False)
+            self._evict()
         return state
+
+    def _evict(self) -> None:
+        """Drop the least recently used states beyond ``MAX_VEHICLE_STATES``, never a streaming vehicle's.
+
+        A streaming vehicle's state is where its position on the route is: losing it mid-trip would
+        put the ETA check back on the route's first edge.
+        """
+        excess = len(self._states) - MAX_VEHICLE_STATES
+        if excess <= 0:
+            return
+        idle = [v for v in self._states if v not in self._streams][:excess]
+        for vehicle_id in idle:
+            del self._states[vehicle_id]
 
     async def _profile(self, state: _VehicleState, driver_id: str | None) -> dict[str, Any] | None:
         if not state.profile_loaded:
@@ -249,7 +265,10 @@ class VehicleRuntime:
         async with self._lock(vehicle_id):
             result = await self._telemetry(vehicle_id, body)
             if result["arrived"]:
-                self.forget(vehicle_id)  # the trip is over: nothing of its window is needed again
+                # The trip is over: its behaviour window is not needed again, but the plan's state
+                # stays, marked arrived, so the ETA check does not re-plan a parked vehicle from its
+                # origin (a state rebuilt from scratch would put it back on the route's first edge).
+                self._states[vehicle_id] = _VehicleState(plan_id=self._states[vehicle_id].plan_id, arrived=True)
             return result
 
     async def _telemetry(self, vehicle_id: str, body: TelemetryCreate) -> dict[str, Any]:
@@ -359,8 +378,10 @@ class VehicleRuntime:
                     if trip is None or int(trip.get("planned_seq", -1)) >= int(view.snapshot.seq):
                         continue  # no trip, or planned on this snapshot already (maybe by another worker)
                     state = self._state(vehicle_id, trip)
+                    if state.arrived:
+                        continue
                     edges = list(trip["edges"])
-                    current = state.last_edge if state.last_edge is not None and state.last_edge in edges else edges[0]
+                    current = state.last_edge if state.last_edge in edges else edges[0]
                     position = edges.index(current, min(state.position, len(edges) - 1)) if current in edges[state.position :] else edges.index(current)
                     remaining = edges[position:]
                     if len(remaining) < 2 or not self._eta_due(trip, state, remaining, view):

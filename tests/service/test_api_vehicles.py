@@ -186,25 +186,41 @@ def test_websocket_needs_a_key(api: Api) -> None:
         assert ws.receive_json()["problem"]["status"] == 404  # authenticated; the vehicle simply has no trip
 
 
+def feed_jam(api: Api, edges: list[str]) -> None:
+    """A jam along ``edges`` that has lasted an hour, so the service's cycle-averaged travel times
+    (models.travel_time) have caught up with it."""
+    later = api.resources.live.snapshot().sim_time + 3600.0
+    free = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1, sim_time=later)
+    # Those are averaged over the vehicles on each edge, so the jam has some.
+    route = [api.network.edge_index[e] for e in edges]
+    speed = np.asarray(free.mean_speed, dtype=np.float64).copy()
+    speed[route] /= 5.0
+    vehicles = np.asarray(free.vehicle_count).copy()
+    vehicles[route] = 20
+    api.feed(Snapshot(seq=free.seq, sim_time=free.sim_time, wall_time=time.time(), fingerprint=free.fingerprint,
+                      occupancy=free.occupancy, vehicle_count=vehicles, mean_speed=speed,
+                      travel_time=api.network.length / speed, future_usage=free.future_usage,
+                      signal_state=free.signal_state, time_to_green=free.time_to_green))  # fmt: skip
+
+
+def test_a_streaming_vehicle_that_arrived_is_not_replanned_by_the_eta_check(api: Api) -> None:
+    first = start_trip(api, "car-home")
+    edges = first["route"]["edges"]
+    with api.client.websocket_connect("/v1/vehicles/car-home/stream", headers=UNBOUND) as ws:
+        ws.send_text(json.dumps({"edge": edges[-1], "speed": 0.0, "timestamp": 1.0}))
+        assert ws.receive_json()["arrived"] is True
+        feed_jam(api, edges)
+        api.client.portal.call(api.resources.vehicles.check_eta)  # type: ignore[union-attr]
+        trip = api.client.portal.call(api.resources.stores.trips.get, "car-home")  # type: ignore[union-attr]
+    assert trip["plan_id"] == first["trip"]["plan_id"]  # no plan from the origin for a parked vehicle
+
+
 def test_eta_trigger_on_a_new_snapshot_pushes_a_plan_to_streaming_vehicles(api: Api) -> None:
     first = start_trip(api, "car-eta")
     with api.client.websocket_connect("/v1/vehicles/car-eta/stream", headers=UNBOUND) as ws:
         ws.send_text(json.dumps({"edge": first["route"]["edges"][0], "speed": 8.0, "timestamp": 1.0}))
         assert ws.receive_json()["type"] == "telemetry"
-        # A jam along the planned route that has lasted an hour, so the service's cycle-averaged
-        # travel times (models.travel_time) have caught up with it.
-        later = api.resources.live.snapshot().sim_time + 3600.0
-        free = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1, sim_time=later)
-        # Those are averaged over the vehicles on each edge, so the jam has some.
-        route = [api.network.edge_index[e] for e in first["route"]["edges"]]
-        speed = np.asarray(free.mean_speed, dtype=np.float64).copy()
-        speed[route] /= 5.0
-        vehicles = np.asarray(free.vehicle_count).copy()
-        vehicles[route] = 20
-        api.feed(Snapshot(seq=free.seq, sim_time=free.sim_time, wall_time=time.time(), fingerprint=free.fingerprint,
-                          occupancy=free.occupancy, vehicle_count=vehicles, mean_speed=speed,
-                          travel_time=api.network.length / speed, future_usage=free.future_usage,
-                          signal_state=free.signal_state, time_to_green=free.time_to_green))  # fmt: skip
+        feed_jam(api, first["route"]["edges"])
         plan = ws.receive_json()
         assert plan["type"] == "plan" and plan["reason"] == "eta" and plan["plan_id"] == first["trip"]["plan_id"] + 1
         assert plan["route"]["route"]["edges"][0] == first["route"]["edges"][0]
