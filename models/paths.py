@@ -109,22 +109,7 @@ def check_snapshot(network: RoadNetwork, snapshot: Snapshot) -> None:
         raise SnapshotMismatchError(
             f"snapshot {snapshot.seq} has {snapshot.num_edges} edges but the network has {network.num_edges}"
         )
-    # time_to_green may be +inf: the bridge publishes it for a link that never turns green and for
-    # a light whose program it does not know (simulator_bridge.simulation.wait_after_phases), and
-    # signal_wait caps it. Only NaN and negative seconds are broken values.
-    for name, allowed, bad_kind in (
-        ("travel_time", "finite seconds", "negative or non-finite"),
-        ("time_to_green", "seconds that are not negative (+inf for a light that stays red)", "negative or NaN"),
-    ):
-        values = getattr(snapshot, name)
-        bad = (~np.isfinite(values) if name == "travel_time" else np.isnan(values)) | (values < 0)
-        if bad.any():
-            first = int(np.flatnonzero(bad)[0])
-            raise SnapshotFormatError(
-                f"snapshot {snapshot.seq} has {int(bad.sum())} {bad_kind} {name} values "
-                f"(first on edge {network.edge_ids[first]!r}: {values[first]}); the bridge must publish "
-                f"{allowed}"
-            )
+    snapshot.check_values(network.edge_ids)
 
 
 MAX_SIGNAL_WAIT_S = 3600.0

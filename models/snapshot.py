@@ -11,8 +11,10 @@ The header names each array with its dtype and length; ``from_bytes`` checks all
 from __future__ import annotations
 
 import json
+import math
 import struct
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -67,6 +69,31 @@ class Snapshot:
     @property
     def num_edges(self) -> int:
         return len(self.occupancy)
+
+    def check_values(self, edge_ids: Sequence[str] | None = None) -> None:
+        """Raise SnapshotFormatError unless every value is one the planner can use.
+
+        Times, speeds and occupancies are finite and not negative, counts are not negative, and
+        ``time_to_green`` is not NaN or negative: it may be +inf, for a link that never turns green
+        (``models.paths.signal_wait`` caps it). ``edge_ids`` (the network's) names the first bad edge.
+        """
+        if not math.isfinite(float(self.sim_time)):
+            raise SnapshotFormatError(f"snapshot {self.seq} has sim_time {self.sim_time!r}; the bridge must publish finite simulated seconds")
+        for name in ("occupancy", "mean_speed", "travel_time", "vehicle_count", "future_usage", "time_to_green"):
+            values = getattr(self, name)
+            usable = ~np.isnan(values) if name == "time_to_green" else np.isfinite(values)
+            bad = ~usable | (values < 0)
+            if bad.any():
+                first = int(np.flatnonzero(bad)[0])
+                where = f"edge {edge_ids[first]!r}" if edge_ids is not None else f"edge index {first}"
+                if name == "time_to_green":
+                    kind, allowed = "negative or NaN", "seconds that are not negative (+inf for a light that stays red)"
+                else:
+                    kind, allowed = "negative or non-finite", "finite values that are not negative"
+                raise SnapshotFormatError(
+                    f"snapshot {self.seq} has {int(bad.sum())} {kind} {name} values (first on {where}: {values[first]}); "
+                    f"the bridge must publish {allowed}"
+                )
 
     def age(self, now: float | None = None) -> float:
         """Seconds since the snapshot was taken, by wall clock."""

@@ -36,8 +36,9 @@ to green) stays instantaneous: those are facts about now, and the signal waits a
 the live ``time_to_green`` (``models.paths.edge_costs``).
 
 The first snapshot, and the first after simulated time went backwards (a reloaded simulation),
-starts the average at its own speeds. A snapshot with a NaN or infinite speed, count or time is
-refused (``SnapshotFormatError``) before it touches the average, which carries on with the next one.
+starts the average at its own speeds. A snapshot with a value the planner cannot use (``Snapshot.check_values``:
+a NaN or infinite speed, count or time) is refused (``SnapshotFormatError``) before it touches the average, which
+carries on with the next one.
 """
 
 from __future__ import annotations
@@ -47,7 +48,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from models.errors import SnapshotFormatError
 from models.network import RoadNetwork
 from models.paths import QUEUE_DISCHARGE_SPEED_MPS
 from models.snapshot import Snapshot
@@ -101,7 +101,9 @@ class TravelTimeSmoother:
                 f"snapshot has {snapshot.num_edges} edges but the smoother's network has {len(self._length)}; "
                 "smooth each network's snapshots with its own TravelTimeSmoother"
             )
-        self._check_finite(snapshot)
+        # Checked before any state changes: one NaN (or 0 vehicles * inf m/s) folded into the
+        # exponential average would stay in it for good, and every later travel time would be NaN.
+        snapshot.check_values(self.network.edge_ids)
         count = np.maximum(snapshot.vehicle_count.astype(np.float64), 0.0)
         speed = np.maximum(snapshot.mean_speed.astype(np.float64), 0.0)
         vehicles = count + self.prior_vehicles
@@ -116,22 +118,3 @@ class TravelTimeSmoother:
         self._sim_time = float(snapshot.sim_time)
         travel = self._length / np.maximum(self._distance / self._vehicles, QUEUE_DISCHARGE_SPEED_MPS)
         return replace(snapshot, travel_time=travel)
-
-    def _check_finite(self, snapshot: Snapshot) -> None:
-        # Checked before any state changes: one NaN (or 0 vehicles * inf m/s) folded into the
-        # exponential average would stay in it for good, and every later travel time would be NaN.
-        if not math.isfinite(float(snapshot.sim_time)):
-            raise SnapshotFormatError(
-                f"snapshot {snapshot.seq} has sim_time {snapshot.sim_time!r}; the bridge must publish finite "
-                "simulated seconds (the travel-time average was left unchanged)"
-            )
-        for name in ("vehicle_count", "mean_speed"):
-            values = getattr(snapshot, name)
-            bad = ~np.isfinite(values)
-            if bad.any():
-                first = int(np.flatnonzero(bad)[0])
-                raise SnapshotFormatError(
-                    f"snapshot {snapshot.seq} has {int(bad.sum())} NaN or infinite {name} values (first on edge "
-                    f"{self.network.edge_ids[first]!r}: {values[first]}); the bridge must publish finite values "
-                    "(the travel-time average was left unchanged)"
-                )

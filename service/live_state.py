@@ -61,6 +61,7 @@ class LiveState:
         self._travel_times = TravelTimeSmoother(network)
         self._unreachable: str | None = None
         self._rejected = 0
+        self._logged_rejections: set[str] = set()
         self._lock = threading.Lock()
 
     def publish(self, snapshot: Snapshot) -> bool:
@@ -72,6 +73,7 @@ class LiveState:
         """
         if snapshot.fingerprint != self.network.fingerprint or snapshot.num_edges != self.network.num_edges:
             self._reject(
+                "foreign",
                 "ignoring live state for network %s… (%d edges): this node serves %s… (%d edges); "
                 "run the bridge on the same scenario as the service",
                 snapshot.fingerprint[:12], snapshot.num_edges, self.network.fingerprint[:12], self.network.num_edges,
@@ -80,18 +82,20 @@ class LiveState:
         try:
             smoothed = self._travel_times.update(snapshot)
         except SnapshotFormatError as exc:
-            self._reject("ignoring a broken live-state snapshot, serving the last good one: %s", exc)
+            self._reject("broken", "ignoring a broken live-state snapshot, serving the last good one: %s", exc)
             return False
         with self._lock:
             self._latest = smoothed
             self._unreachable = None
         return True
 
-    def _reject(self, message: str, *args: object) -> None:
-        # Logged once: a misconfigured bridge repeats the same fault on every step.
+    def _reject(self, reason: str, message: str, *args: object) -> None:
+        # Logged once per reason: a misconfigured bridge repeats the same fault on every step, and
+        # one broken snapshot must not silence the error that the bridge runs another scenario.
         with self._lock:
             self._rejected += 1
-            first = self._rejected == 1
+            first = reason not in self._logged_rejections
+            self._logged_rejections.add(reason)
         if first:
             log.error(message, *args)
 

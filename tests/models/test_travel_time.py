@@ -138,9 +138,9 @@ def test_bad_arguments_say_what_is_wrong() -> None:
 @pytest.mark.parametrize(
     ("speed_ab", "vehicles_ab", "message"),
     [
-        (math.nan, 1.0, r"1 NaN or infinite mean_speed values \(first on edge 'AB': nan\)"),
+        (math.nan, 1.0, r"1 negative or non-finite mean_speed values \(first on edge 'AB': nan\)"),
         # No vehicles at an infinite speed: 0 * inf is NaN in the weighted sum.
-        (math.inf, 0.0, r"1 NaN or infinite mean_speed values \(first on edge 'AB': inf\)"),
+        (math.inf, 0.0, r"1 negative or non-finite mean_speed values \(first on edge 'AB': inf\)"),
     ],
 )
 def test_a_broken_speed_is_refused_and_leaves_the_average_as_it_was(speed_ab: float, vehicles_ab: float, message: str) -> None:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from models.network import RoadNetwork, classify_road_type
 from models.snapshot import Snapshot
@@ -58,3 +60,18 @@ def test_a_snapshot_of_another_network_is_counted_as_rejected() -> None:
     assert not state.publish(foreign)
     assert state.rejected == 1 and state.latest is None
 
+
+
+def test_a_broken_snapshot_does_not_silence_the_foreign_network_error(caplog: pytest.LogCaptureFixture) -> None:
+    net = two_road_network()
+    state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0)
+    good = Snapshot.free_flow(net, seq=1, sim_time=1.0)
+    with caplog.at_level(logging.ERROR, logger="edgeroute.service.state"):
+        assert not state.publish(replace(good, occupancy=np.array([np.nan, 0.0], np.float32)))
+        assert not state.publish(replace(good, seq=2, fingerprint="0" * 64))
+        assert not state.publish(replace(good, seq=3, fingerprint="0" * 64))
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2  # each reason once
+    assert "broken" in messages[0] and "occupancy" in messages[0]
+    assert "run the bridge on the same scenario" in messages[1]
+    assert state.rejected == 3 and state.latest is None
