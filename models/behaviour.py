@@ -41,12 +41,13 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from models.config_checks import check_numbers
 from models.errors import TrajectoryError
 from models.network import RoadNetwork
 from models.trajectory import TrajectoryRecords
@@ -110,20 +111,13 @@ class BehaviourThresholds:
             ("free_speed_mps", lambda v: v >= 0, ">= 0"),
             ("min_free_share", lambda v: 0 <= v <= 1, "in [0, 1] (0 disables the uninformative label)"),
         )
-        _check_numbers("BehaviourThresholds", self, checks)
+        check_numbers("BehaviourThresholds", self, checks)
 
     @property
     def min_shares(self) -> np.ndarray:
         """Minimum share per indicator, in ``INDICATORS`` order."""
         e, s = self.event_min_share, self.state_min_share
         return np.array([e, e, e, s, s])
-
-
-def _check_numbers(owner: str, config: object, checks: tuple[tuple[str, Callable[[float], bool], str], ...]) -> None:
-    for name, ok, what in checks:
-        value = getattr(config, name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
-            raise ValueError(f"{owner}.{name} must be a finite number {what}, got {value!r}")
 
 
 def sample_indicators(
@@ -361,7 +355,7 @@ class EstimatorConfig:
             ("min_window_s", lambda v: v >= 0, ">= 0"),
             ("min_expected_normal", lambda v: 0 <= v <= 1, "in [0, 1] (a probability)"),
         )
-        _check_numbers("EstimatorConfig", self, checks)
+        check_numbers("EstimatorConfig", self, checks)
         # The window never spans more than window_s, so a longer minimum would never be ready.
         if self.min_window_s > self.window_s:
             raise ValueError(

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from models.config_checks import check_numbers
 from models.network import RoadNetwork
 
 
@@ -84,10 +85,7 @@ class MapMatchingConfig:
             ("max_piece_m", lambda v: v > 0, "> 0"),
             ("max_gap_s", lambda v: v > 0, "> 0"),
         )
-        for name, ok, what in checks:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok(value):
-                raise ValueError(f"MapMatchingConfig.{name} must be a finite number {what}, got {value!r}")
+        check_numbers("MapMatchingConfig", self, checks)
         value = self.max_candidates
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ValueError(f"MapMatchingConfig.max_candidates must be a positive integer, got {value!r}")
@@ -157,14 +155,10 @@ class MapMatcher:
         self.ux, self.uy = (self.bx - self.ax) / safe, (self.by - self.ay) / safe
         self.slack = float(length.max()) / 2.0 if len(length) else 0.0
         self.tree = cKDTree(np.column_stack(((self.ax + self.bx) / 2, (self.ay + self.by) / 2)))
-        num_edges = network.num_edges
         # The turns the network allows, not every edge leaving the junction: a vehicle in the trace
         # drove SUMO's connections, so a forbidden turn (or a U-turn the net leaves out) is no
         # explanation of two consecutive fixes.
-        succ_from = np.repeat(np.arange(num_edges, dtype=np.int64), np.diff(network.conn_indptr))
-        succ_to = network.conn_to.astype(np.int64)
-        self.successor_keys = np.unique(succ_from.astype(np.int64) * num_edges + succ_to)
-        self.two_hop_keys = _two_hop_keys(succ_from, succ_to, num_edges)
+        self.two_hop_keys = _two_hop_keys(network.conn_from, network.conn_to, network.num_edges)
 
     @classmethod
     def for_network(cls, network: RoadNetwork, config: MapMatchingConfig | None = None) -> "MapMatcher":
@@ -246,7 +240,7 @@ class MapMatcher:
         out = np.full(key.shape, cfg.disconnected_log_prob)
         connected = _member(key, self.two_hop_keys)
         out[connected] = cfg.two_hop_log_prob
-        successor = _member(key, self.successor_keys)
+        successor = self.network.turns_allowed(prev_edge, next_edge) & (prev_edge >= 0) & (next_edge >= 0)
         out[successor] = cfg.successor_log_prob
         same = prev_edge == next_edge
         out[same] = 0.0

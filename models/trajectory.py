@@ -606,7 +606,8 @@ def write_trajectories(
     path.parent.mkdir(parents=True, exist_ok=True)
     # Streamed chunk by chunk into the temp file: a driver-month would double its size in memory
     # if it were built as one string for write_atomic first.
-    with open_atomic(path, mode=0o644) as fh:
+    # Owner-only: a trajectory is a driver's movements, personal data the profile is derived from.
+    with open_atomic(path, mode=0o600) as fh:
         if fmt == "csv":
             fh.write((",".join(names) + "\n").encode("utf-8"))
         for start in range(0, len(records), chunk_rows):

@@ -280,15 +280,11 @@ def _start_state_feed(resources: Resources) -> None:
         bus = MemoryStateBus()
         bridge = EmbeddedBridge(settings.scenario_dir, settings.period, bus, speed=settings.bridge_speed).start()
         resources.background.append(bridge)  # at once, so that a failure from here on still stops it
-        follower = BusFollower(resources.live, bus.subscribe, name="embedded-state").start()
-        # The follower stops first so nothing reads a bus whose publisher is shutting down.
-        resources.background.insert(resources.background.index(bridge), follower)
+        resources.background.append(BusFollower(resources.live, bus.subscribe, name="embedded-state").start())
         return
     subscribe, close = _redis_state_subscriber(settings)
     resources.background.append(_Closer(close))
-    follower = BusFollower(resources.live, subscribe, name="redis-state").start()
-    # The follower stops before its client is closed under it.
-    resources.background.insert(len(resources.background) - 1, follower)
+    resources.background.append(BusFollower(resources.live, subscribe, name="redis-state").start())
 
 
 class _Closer:
@@ -309,7 +305,11 @@ TASK_STOP_TIMEOUT_S = 3.0
 
 
 async def close_resources(resources: Resources) -> None:
-    """Stop background work in reverse dependency order, then close the stores (each step bounded)."""
+    """Stop background work in the reverse of its start order, then close the stores (each step bounded).
+
+    Things are started after what they depend on, so reversing the order stops, e.g., a bus
+    follower before the publisher or Redis client it reads.
+    """
     tasks = [b for b in resources.background if isinstance(b, asyncio.Task)]
     for task in tasks:
         task.cancel()
@@ -322,7 +322,7 @@ async def close_resources(resources: Resources) -> None:
             _, pending = await asyncio.wait(pending, timeout=TASK_STOP_TIMEOUT_S)
         for task in pending:
             log.error("background task %s did not stop within %.0f s of two cancellations; leaving it", task.get_name(), 2 * TASK_STOP_TIMEOUT_S)
-    for item in resources.background:
+    for item in reversed(resources.background):
         if not isinstance(item, asyncio.Task):
             try:
                 await asyncio.wait_for(asyncio.to_thread(item.stop), SHUTDOWN_STEP_TIMEOUT_S)

@@ -113,14 +113,12 @@ class ActiveModel:
     manifest: BundleManifest
     qnet: RouteQNetwork
     preference: PreferenceVector | None
+    reward_weights: RewardWeights
+    """ω the model was trained with; built once here, since every route request reads it."""
 
     @property
     def kind(self) -> str:
         return self.manifest.kind
-
-    @property
-    def reward_weights(self) -> RewardWeights:
-        return self.manifest.weights()
 
     @classmethod
     def from_bundle(cls, bundle: LoadedBundle) -> "ActiveModel":
@@ -144,7 +142,7 @@ class ActiveModel:
                 "but has no attribute vector, so its reward cannot be computed for drivers without a preference; "
                 "train generic bundles with satisfaction weight 0"
             )
-        return cls(ref=manifest.ref, manifest=manifest, qnet=qnet, preference=preference)
+        return cls(ref=manifest.ref, manifest=manifest, qnet=qnet, preference=preference, reward_weights=manifest.weights())
 
 
 @dataclass(frozen=True)

@@ -180,6 +180,16 @@ class Settings(BaseSettings):
 
 
 
+NAMESPACE_RULE = "1 to 64 letters, digits, '_', '.' or '-'"
+
+
+def check_state_namespace(value: str, what: str = "the state namespace") -> str:
+    """``value`` if the service can follow it (``STATE_NAMESPACE_PATTERN``), else SettingsError."""
+    if not re.fullmatch(STATE_NAMESPACE_PATTERN, value):
+        raise SettingsError(f"invalid {what} {value!r}: it must be {NAMESPACE_RULE}")
+    return value
+
+
 def state_namespace_setting() -> str:
     """The namespace the service follows (``EDGEROUTE_STATE_NAMESPACE``, else the default).
 
@@ -188,9 +198,4 @@ def state_namespace_setting() -> str:
     one variable, with ``Settings``' own default and pattern. SettingsError when it is invalid.
     """
     value = os.environ.get("EDGEROUTE_STATE_NAMESPACE", Settings.model_fields["state_namespace"].default)
-    if not re.fullmatch(STATE_NAMESPACE_PATTERN, value):
-        raise SettingsError(
-            f"invalid service setting EDGEROUTE_STATE_NAMESPACE={value!r}: it must be 1 to 64 letters, digits, "
-            "'_', '.' or '-'"
-        )
-    return value
+    return check_state_namespace(value, "service setting EDGEROUTE_STATE_NAMESPACE")

@@ -289,7 +289,10 @@ def paired_realized(mine: list[RequestRecord], theirs: list[RequestRecord]) -> d
     pairs). The arrived shares are over each policy's own requests: they say what the pairing left out.
     """
     by_key = {(r.period, r.seed, r.index): r for r in theirs}
-    pairs: list[tuple[RequestRecord, RequestRecord]] = []
+    # Per pair: (realized s, depart delay s) under each policy, and the pair's episode.
+    mine_t: list[tuple[float, float]] = []
+    theirs_t: list[tuple[float, float]] = []
+    episodes: list[object] = []
     for a in mine:
         b = by_key.get((a.period, a.seed, a.index))
         if b is None:
@@ -299,8 +302,10 @@ def paired_realized(mine: list[RequestRecord], theirs: list[RequestRecord]) -> d
                 f"request {a.index} of {a.period} seed {a.seed} went {a.source}->{a.destination} under {a.policy} but "
                 f"{b.source}->{b.destination} under {b.policy}: the episodes did not replay the same requests"
             )
-        if _arrived(a) and _arrived(b):
-            pairs.append((a, b))
+        if a.realized_time is not None and a.depart_delay is not None and b.realized_time is not None and b.depart_delay is not None:
+            mine_t.append((a.realized_time, a.depart_delay))
+            theirs_t.append((b.realized_time, b.depart_delay))
+            episodes.append((a.period, a.seed))
 
     def share(records: list[RequestRecord]) -> float:
         return sum(map(_arrived, records)) / len(records) if records else float("nan")
@@ -308,16 +313,14 @@ def paired_realized(mine: list[RequestRecord], theirs: list[RequestRecord]) -> d
     def mean(values: list[float]) -> float:
         return float(np.mean(values)) if values else float("nan")
 
-    realized = mean([a.realized_time for a, _ in pairs])  # type: ignore[misc]
-    baseline = mean([b.realized_time for _, b in pairs])  # type: ignore[misc]
-    from_request = mean([a.realized_time + a.depart_delay for a, _ in pairs])  # type: ignore[operator]
-    baseline_from_request = mean([b.realized_time + b.depart_delay for _, b in pairs])  # type: ignore[operator]
-    difference = (
-        paired_difference([a.realized_time for a, _ in pairs], [b.realized_time for _, b in pairs], [(a.period, a.seed) for a, _ in pairs])  # type: ignore[misc]
-        if pairs else None
-    )
+    pairs = len(episodes)
+    mine_s, theirs_s = [t for t, _ in mine_t], [t for t, _ in theirs_t]
+    realized, baseline = mean(mine_s), mean(theirs_s)
+    from_request = mean([t + d for t, d in mine_t])
+    baseline_from_request = mean([t + d for t, d in theirs_t])
+    difference = paired_difference(mine_s, theirs_s, episodes) if pairs else None
     return {
-        "pairs": len(pairs),
+        "pairs": pairs,
         "realized_mean_s": realized,
         "baseline_realized_mean_s": baseline,
         "realized_ratio": realized / baseline - 1.0 if pairs else float("nan"),

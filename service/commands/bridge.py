@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 import sys
 
 
@@ -37,12 +36,13 @@ def _realtime_factor(text: str) -> float:
 
 
 def _namespace(text: str) -> str:
-    from service.settings import STATE_NAMESPACE_PATTERN
+    from service.settings import NAMESPACE_RULE, SettingsError, check_state_namespace
 
     # The service's own rule, so that the bridge cannot publish under a name it would refuse to follow.
-    if not re.fullmatch(STATE_NAMESPACE_PATTERN, text):
-        raise argparse.ArgumentTypeError(f"{text!r} must be 1 to 64 letters, digits, '_', '.' or '-'")
-    return text
+    try:
+        return check_state_namespace(text)
+    except SettingsError:
+        raise argparse.ArgumentTypeError(f"{text!r} must be {NAMESPACE_RULE}") from None
 
 
 def bridge_namespace(args: argparse.Namespace) -> str:

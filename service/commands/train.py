@@ -89,10 +89,11 @@ def _run(args: argparse.Namespace) -> int:
         steps = args.episodes * env.requests_per_episode
         updates = max(0, steps - dqn.learning_starts) // dqn.train_frequency
         try:
+            # Built even when the run is too short for any gradient step, so a bad value is refused
+            # whatever --episodes says; such a run has no step size to anneal and keeps ``dqn``.
             annealed = replace(dqn, learning_rate_end=args.learning_rate_end, learning_rate_decay_updates=max(updates, 1))
         except ValueError as exc:
             raise EdgerouteError(f"--learning-rate-end: {exc}") from None
-        # A run too short for any gradient step has no step size to anneal.
         dqn = annealed if updates > 0 else dqn
     config = TrainConfig(
         bundle_id=bundle_id,

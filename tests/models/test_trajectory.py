@@ -241,7 +241,7 @@ def test_write_then_read_round_trips_csv_jsonl_and_gzip(tmp_path: Path, net: Roa
 def test_written_files_are_readable_by_others_and_a_failed_write_leaves_nothing(tmp_path: Path, net: RoadNetwork) -> None:
     records = TrajectoryRecords.from_columns(**{f: np.zeros(3) for f in REQUIRED_FIELDS}, edge=np.zeros(3))
     path = write_trajectories(tmp_path / "driver.csv", records, net)
-    assert stat.S_IMODE(path.stat().st_mode) == 0o644  # not the 0600 of the temp file it was renamed from
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600  # a driver's movements: readable by the owner only
     before = path.read_bytes()
     bad = TrajectoryRecords.from_columns(**{f: np.zeros(3) for f in REQUIRED_FIELDS}, edge=np.array([0, 0, 7]))
     with pytest.raises(IndexError):  # edge 7 does not exist: fails half-way through writing the rows
