@@ -37,7 +37,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from models.features import REQUEST_NODE_COLUMNS, GraphFeatures
+from models.features import REQUEST_NODE_COLUMNS, GraphFeatures, tensors_equal
 from models.qnet import QNetConfig, RouteQNetwork
 
 
@@ -147,7 +147,7 @@ def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
     return float(start + (end - start) * max(t, 0) / duration)
 
 
-@dataclass
+@dataclass(eq=False)
 class RouteObservation:
     """What the agent sees for one route request: the graph and its K candidates.
 
@@ -172,6 +172,16 @@ class RouteObservation:
             raise ValueError("observation has no valid candidate; a request needs at least one candidate path")
         if self.candidate_x is not None and (self.candidate_x.ndim != 2 or self.candidate_x.shape[0] != self.masks.shape[0]):
             raise ValueError(f"candidate_x must be (K, F_c) with K = {self.masks.shape[0]}, got {tuple(self.candidate_x.shape)}")
+
+    def __eq__(self, other: object) -> bool:
+        # By value, as Gymnasium's checks compare observations (a same seed gives an equal one).
+        if not isinstance(other, RouteObservation):
+            return NotImplemented
+        return self.graph == other.graph and all(
+            tensors_equal(getattr(self, f), getattr(other, f)) for f in ("masks", "valid", "candidate_x")
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # mutable tensors
 
     @property
     def candidate_width(self) -> int:

@@ -149,7 +149,14 @@ def feature_spec() -> dict[str, Any]:
     }
 
 
-@dataclass
+def tensors_equal(a: object, b: object) -> bool:
+    """Value equality of two tensors (or two Nones): same shape, dtype and values."""
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        return a.dtype == b.dtype and torch.equal(a, b)
+    return a is None and b is None
+
+
+@dataclass(eq=False)
 class GraphFeatures:
     """The graph of one (snapshot, request): junctions as nodes, directed roads as edges.
 
@@ -160,6 +167,14 @@ class GraphFeatures:
     node_x: torch.Tensor  # (N, NUM_NODE_FEATURES) float32
     edge_index: torch.Tensor  # (2, E) int64
     edge_attr: torch.Tensor  # (E, NUM_EDGE_FEATURES) float32, without the selected indicator
+
+    def __eq__(self, other: object) -> bool:
+        # By value: a dataclass's own __eq__ would compare tensors elementwise and fail on truth.
+        if not isinstance(other, GraphFeatures):
+            return NotImplemented
+        return all(tensors_equal(getattr(self, f), getattr(other, f)) for f in ("node_x", "edge_index", "edge_attr"))
+
+    __hash__ = None  # type: ignore[assignment]  # mutable tensors
 
     @property
     def num_nodes(self) -> int:

@@ -198,6 +198,21 @@ class CandidatePath:
         """SUMO ids of the edges, in driving order (what a vehicle's route needs)."""
         return [network.edge_ids[e] for e in self.edges]
 
+    def __eq__(self, other: object) -> bool:
+        # By value (the same route with the same times), as a dataclass's own __eq__ would compare
+        # the arrays elementwise; Gymnasium's determinism check compares the step info holding one.
+        if not isinstance(other, CandidatePath):
+            return NotImplemented
+        return (
+            np.array_equal(self.edges, other.edges)
+            and np.array_equal(self.junctions, other.junctions)
+            and (self.length_m, self.ideal_time, self.actual_time, self.signal_wait)
+            == (other.length_m, other.ideal_time, other.actual_time, other.signal_wait)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.edges.tobytes(), self.actual_time))  # the arrays are read-only
+
 
 @dataclass(frozen=True)
 class CandidateSettings:

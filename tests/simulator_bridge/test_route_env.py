@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -295,3 +297,18 @@ def test_the_observation_space_checks_shapes_and_refuses_to_sample(scenario: Sce
     assert space == RouteObservationSpace(net.num_junctions, net.num_edges, 4) != RouteObservationSpace(net.num_junctions, net.num_edges, 5)
     with pytest.raises(NotImplementedError, match="sample the action_space"):
         space.sample()
+
+
+def test_gymnasiums_env_checker_passes_without_warnings(scenario: Scenario) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = RouteEnv(scenario, "morning", weights=RewardWeights.GENERIC, config=replace(SMALL, requests_per_episode=4), seed=3)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            # Spaces, seeded reset and step determinism (same seed and action, equal observation,
+            # reward and info), the passive step checks; there is nothing to render.
+            check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+    assert [str(w.message) for w in caught] == []
