@@ -8,35 +8,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from models.network import RoadNetwork, classify_road_type
 from models.snapshot import Snapshot
 from service.live_state import LiveState
-
-
-def two_road_network() -> RoadNetwork:
-    xy = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
-    shapes = (xy[[0, 1]], xy[[1, 2]])
-    return RoadNetwork(
-        junction_ids=("A", "B", "C"),
-        junction_xy=xy,
-        roundabout_junction=np.zeros(3, bool),
-        edge_ids=("ab", "bc"),
-        edge_from=np.array([0, 1], np.int32),
-        edge_to=np.array([1, 2], np.int32),
-        lanes=np.ones(2, np.int16),
-        length=np.array([100.0, 100.0]),
-        speed_limit=np.full(2, 10.0),
-        road_type=np.array([classify_road_type(s) for s in shapes], np.int8),
-        complexity=np.zeros(2, np.int8),
-        signalised=np.zeros(2, bool),
-        tls_id=("", ""),
-        tls_link_index=np.full(2, -1, np.int32),
-        edge_shapes=shapes,
-    )
+from tests.networks import two_edge_network
 
 
 def test_a_snapshot_with_nan_speeds_is_skipped_and_the_feed_carries_on() -> None:
-    net = two_road_network()
+    net = two_edge_network()
     state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0)
     good = Snapshot.free_flow(net, seq=1, sim_time=10.0)
     assert state.publish(good)
@@ -46,15 +24,15 @@ def test_a_snapshot_with_nan_speeds_is_skipped_and_the_feed_carries_on() -> None
 
     assert state.rejected == 1
     assert state.latest is not None and state.latest.seq == 1
-    slower = replace(good, seq=3, sim_time=12.0, vehicle_count=np.array([1, 0], np.int32), mean_speed=np.array([5.0, 10.0], np.float32))
+    slower = replace(good, seq=3, sim_time=12.0, vehicle_count=np.array([1, 0], np.int32), mean_speed=np.array([5.0, 13.89], np.float32))
     assert state.publish(slower)
     assert state.latest.seq == 3
     assert np.all(np.isfinite(state.latest.travel_time))
-    assert state.latest.travel_time[0] > 10.0  # the average moved towards the slower vehicle
+    assert state.latest.travel_time[0] > net.free_flow_time[0]  # the average moved towards the slower vehicle
 
 
 def test_a_snapshot_of_another_network_is_counted_as_rejected() -> None:
-    net = two_road_network()
+    net = two_edge_network()
     state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0)
     foreign = replace(Snapshot.free_flow(net, seq=1, sim_time=1.0), fingerprint="0" * 64)
     assert not state.publish(foreign)
@@ -63,7 +41,7 @@ def test_a_snapshot_of_another_network_is_counted_as_rejected() -> None:
 
 
 def test_a_broken_snapshot_does_not_silence_the_foreign_network_error(caplog: pytest.LogCaptureFixture) -> None:
-    net = two_road_network()
+    net = two_edge_network()
     state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0)
     good = Snapshot.free_flow(net, seq=1, sim_time=1.0)
     with caplog.at_level(logging.ERROR, logger="edgeroute.service.state"):
