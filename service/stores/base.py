@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from models.errors import EdgerouteError
+from models.keys import job_key
 
 
 class StoreUnavailableError(EdgerouteError):
@@ -75,10 +76,9 @@ def check_id(value: str, what: str) -> str:
 
 
 def check_job_id(job_id: str) -> str:
-    """``job_id`` when it is a non-empty string without ':' or whitespace (``models.keys.job_key``'s rule)."""
-    check_id(job_id, "job id")
-    if any(c in job_id for c in ": \t\r\n"):
-        raise ValueError(f"job id {job_id!r} must be non-empty and contain no ':' or whitespace")
+    """``job_id`` when ``models.keys.job_key`` accepts it (non-empty, no ':' or whitespace), so the
+    memory store refuses exactly the ids the Redis one cannot name; ValueError otherwise."""
+    job_key(job_id)
     return job_id
 
 

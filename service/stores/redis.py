@@ -62,7 +62,6 @@ from service.stores.base import (
     StoreUnavailableError,
     UnknownBundleError,
     check_id,
-    check_job_id,
     encode_json,
     job_ttl_seconds,
     trip_plan_id,
@@ -225,7 +224,7 @@ class RedisJobStore:
         self._backend = backend
 
     def _key(self, job_id: str) -> str:
-        return job_key(check_job_id(job_id), self._backend.namespace)
+        return job_key(job_id, self._backend.namespace)  # which refuses a bad id
 
     async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
         key = self._key(job_id)
