@@ -257,8 +257,10 @@ async def _raw_post(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, 
 
 def raw_request(port: int, body: dict[str, Any]) -> bytes:
     payload = json.dumps(body).encode()
+    # Trips for many drivers go through the operator key (a vehicle key plans for its own driver only).
+    key = OPERATOR_KEY if "driver_id" in body else VEHICLE_KEY
     return (
-        f"POST /v1/routes HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-API-Key: {VEHICLE_KEY}\r\n"
+        f"POST /v1/routes HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nX-API-Key: {key}\r\n"
         f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
     ).encode() + payload
 

@@ -49,14 +49,19 @@ def profiles_key(namespace: str = DEFAULT_NAMESPACE) -> str:
     return f"{_service_prefix(namespace)}:profiles"
 
 
+def _key_part(value: str, what: str) -> str:
+    """``value`` as the last part of a key; ValueError when it is empty or has ':' or whitespace."""
+    if not isinstance(value, str) or not value or any(c in value for c in ": \t\r\n"):
+        raise ValueError(f"{what} {value!r} must be non-empty and contain no ':' or whitespace")
+    return value
+
+
 def job_key(job_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
     """String key holding one trajectory-profiling job's state as JSON, written with an expiry.
 
     One key per job, so that each record expires on its own (``SET ... EX``); a hash field cannot.
     """
-    if not isinstance(job_id, str) or not job_id or any(c in job_id for c in ": \t\r\n"):
-        raise ValueError(f"job id {job_id!r} must be non-empty and contain no ':' or whitespace")
-    return f"{_service_prefix(namespace)}:job:{job_id}"
+    return f"{_service_prefix(namespace)}:job:{_key_part(job_id, 'job id')}"
 
 
 def trips_key(namespace: str = DEFAULT_NAMESPACE) -> str:
@@ -71,6 +76,14 @@ def plan_ids_key(namespace: str = DEFAULT_NAMESPACE) -> str:
     vehicle grow for as long as the server keeps its data.
     """
     return f"{_service_prefix(namespace)}:plan_ids"
+
+
+def vehicle_owner_key(vehicle_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """String key holding who registered a vehicle id (``VehicleOwner`` JSON), with an expiry.
+
+    One key per vehicle, so that an owner nobody uses expires on its own (``SET NX EX``).
+    """
+    return f"{_service_prefix(namespace)}:owner:{_key_part(vehicle_id, 'vehicle id')}"
 
 
 def bundle_records_key(namespace: str = DEFAULT_NAMESPACE) -> str:

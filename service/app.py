@@ -229,7 +229,9 @@ async def open_resources(settings: Settings) -> Resources:
     )
     resources: Resources | None = None
     try:
-        planner = await asyncio.to_thread(Planner, network, k=settings.k, incremental=prefers_incremental(network))
+        planner = await asyncio.to_thread(
+            Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice
+        )
         live = LiveState(network, stale_after_s=settings.stale_after_s)
         watcher = RegistryWatcher(stores.registry, network, planner, live.snapshot, poll_s=settings.registry_poll_s)
         metrics = Metrics(live.age, lambda: live.stale)

@@ -37,7 +37,7 @@ from service.planner import Planner
 from service.registry_watcher import RegistryWatcher
 from service.settings import Settings
 from service.stores import Stores
-from service.stores.base import BundleRegistry, ProfileStore, PushHub, TripStore
+from service.stores.base import BundleRegistry, ProfileStore, PushHub, TripStore, VehicleOwner
 
 if TYPE_CHECKING:  # both routers import this module
     from service.routers.drivers import JobRunner
@@ -46,13 +46,19 @@ if TYPE_CHECKING:  # both routers import this module
 Role = Literal["vehicle", "operator"]
 
 
+#: ``Principal.key_id`` of the anonymous loopback operator (no key configured at all).
+ANONYMOUS_KEY_ID = "anonymous"
+
+
 @dataclass(frozen=True)
 class Principal:
-    """Who is calling: their role and, for a vehicle key bound to a driver, that driver's id."""
+    """Who is calling: their role, which key (``key_id``, a digest prefix, never the key itself)
+    and, for a vehicle key bound to a driver, that driver's id."""
 
     role: Role
     driver_id: str | None = None
     anonymous: bool = False
+    key_id: str = ANONYMOUS_KEY_ID
 
     @property
     def is_operator(self) -> bool:
@@ -62,8 +68,22 @@ class Principal:
         return self.is_operator or (self.driver_id is not None and hmac.compare_digest(self.driver_id, driver_id))
 
 
+    def as_owner(self) -> VehicleOwner:
+        """The owner record of a vehicle this principal registers."""
+        return VehicleOwner(key_id=self.key_id, driver_id=self.driver_id)
+
+    def owns(self, owner: VehicleOwner) -> bool:
+        """True for the key that registered the vehicle; operators may use every vehicle."""
+        return self.is_operator or hmac.compare_digest(owner.key_id, self.key_id)
+
+
 def _digest(key: str) -> bytes:
     return hashlib.sha256(key.encode("utf-8", "surrogatepass")).digest()
+
+
+def _key_id(digest: bytes) -> str:
+    # 16 bytes of SHA-256: names the key in stores and logs without revealing it.
+    return digest[:16].hex()
 
 
 class KeyRing:
@@ -72,9 +92,11 @@ class KeyRing:
     def __init__(self, settings: Settings) -> None:
         entries: list[tuple[bytes, Principal]] = []
         for key, driver in sorted(settings.vehicle_api_keys.items()):
-            entries.append((_digest(key), Principal("vehicle", driver or None)))
+            digest = _digest(key)
+            entries.append((digest, Principal("vehicle", driver or None, key_id=_key_id(digest))))
         for key in sorted(settings.operator_api_keys):
-            entries.append((_digest(key), Principal("operator")))
+            digest = _digest(key)
+            entries.append((digest, Principal("operator", key_id=_key_id(digest))))
         self._entries = tuple(entries)
         self.anonymous_loopback = settings.anonymous_loopback and not entries
 

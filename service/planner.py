@@ -71,7 +71,9 @@ from models.preferences import PreferenceVector, most_similar, preference_simila
 from models.qnet import BasePass, QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
-from service.settings import DEFAULT_SIMILARITY_THRESHOLD  # one default for the service and direct callers
+from service.settings import DEFAULT_SIMILARITY_THRESHOLD, RouteChoice  # one default for the service and direct callers
+
+ROUTE_CHOICES: tuple[RouteChoice, ...] = ("model", "greedy", "fastest", "shortest")
 
 MAX_CACHED_MODELS = 8
 """Base passes kept (one per model ref): the active generic and preference models plus a few
@@ -286,13 +288,17 @@ def _snapshot_key(snapshot: Snapshot) -> tuple[int, float, float]:
 class Planner:
     """Plans routes on one road network; build once per node, call ``plan`` from any thread."""
 
-    def __init__(self, network: RoadNetwork, *, k: int = 4, incremental: bool = True) -> None:
+    def __init__(self, network: RoadNetwork, *, k: int = 4, incremental: bool = True, choice: RouteChoice = "model") -> None:
         """``k``: candidates per request when the request does not say. ``incremental``: score with
         the cached base pass (the service); False runs the full batched ``forward`` per request
-        (same Q-values to float precision; benchmarks and checks compare the two)."""
+        (same Q-values to float precision; benchmarks and checks compare the two). ``choice``:
+        how the route is picked among the scored candidates (``Settings.route_choice``)."""
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive number of candidate paths, got {k!r}")
+        if choice not in ROUTE_CHOICES:
+            raise ValueError(f"route choice must be one of {', '.join(ROUTE_CHOICES)}, got {choice!r}")
         self.network = network
+        self.choice = choice
         self.k = k
         self.incremental = incremental
         self.generator = CandidateGenerator(network)
@@ -331,12 +337,36 @@ class Planner:
         if start_edge is None:
             paths = self.generator.candidates(source, destination, snapshot, k)
             ideal_time = self.generator.ideal_time(source, destination)
+            if self.choice == "shortest":
+                shortest = self.generator.shortest_distance(source, destination, snapshot)
+                paths = paths if shortest in paths else [*paths, shortest]
         else:
             paths = self.candidates_from_edge(start_edge, destination, snapshot, k, source=source)
             ideal_time = self.generator.ideal_time_from_edge(start_edge, destination)
         q_values = self.score(model, snapshot, paths, ideal_time)
-        chosen = int(np.argmax(q_values))
+        chosen = self._choose(q_values, paths, model, snapshot, ideal_time, driver)
         return self._plan_answer(paths, q_values, chosen, ideal_time, snapshot, model, similarity, driver, stale)
+
+    def _choose(
+        self, q_values: list[float], paths: list[CandidatePath], model: ActiveModel, snapshot: Snapshot, ideal_time: float, driver: PreferenceVector | None
+    ) -> int:
+        """Index of the chosen candidate under ``self.choice``."""
+        if self.choice == "fastest":
+            return int(np.argmin([p.actual_time for p in paths]))
+        if self.choice == "shortest":
+            return int(np.argmin([p.length_m for p in paths]))
+        if self.choice == "greedy":
+            totals = candidate_rewards(
+                model.reward_weights, self.network, snapshot, paths, ideal_time=ideal_time, preference=self._preference(model, driver)
+            )
+            return int(np.argmax(totals))
+        return int(np.argmax(q_values))
+
+    @staticmethod
+    def _preference(model: ActiveModel, driver: PreferenceVector | None) -> PreferenceVector | None:
+        # Satisfaction needs a preference: the driver's when known (a generic model weighs it 0,
+        # so the total is unchanged), else the model's own attribute vector.
+        return driver if driver is not None else (model.preference if model.reward_weights.satisfaction > 0 else None)
 
     def score(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float) -> list[float]:
         """Q-values of candidate paths that share one source and destination (``plan``'s scoring);
@@ -562,9 +592,7 @@ class Planner:
     ) -> RoutePlan:
         net = self.network
         route = paths[chosen]
-        # Satisfaction needs a preference: the driver's when known (a generic model weighs it 0,
-        # so the total is unchanged), else the model's own attribute vector.
-        preference = driver if driver is not None else (model.preference if model.reward_weights.satisfaction > 0 else None)
+        preference = self._preference(model, driver)
         reward = route_reward_from_snapshot(
             model.reward_weights, net, snapshot, route.edges,
             ideal_time=ideal_time, actual_time=route.actual_time, preference=preference,

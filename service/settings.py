@@ -21,7 +21,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -69,6 +69,9 @@ def _split_list(value: Any) -> Any:
     return value
 
 
+RouteChoice = Literal["model", "greedy", "fastest", "shortest"]
+
+
 class Settings(BaseSettings):
     """The service's configuration; see the module docstring for the environment variables."""
 
@@ -102,6 +105,9 @@ class Settings(BaseSettings):
     """Largest bundle or trajectory upload; bigger ones get 413."""
     async_upload_bytes: int = Field(default=1024 * 1024, ge=0)
     """Trajectory uploads larger than this are profiled in the background and answered 202 with a job."""
+    vehicle_owner_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
+    """How long a vehicle id stays registered to the key that first used it, after its last use
+    (a route, telemetry, a stream opened): an id nobody uses for this long can be claimed again."""
     job_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
     """How long a background job's record (status, and its report and profile once done) is kept
     after its last change: a day is long enough for a client to come back and poll a finished job,
@@ -119,6 +125,10 @@ class Settings(BaseSettings):
     """Re-plan when the ETA along the remaining route exceeds its ideal time by this fraction."""
     replan_cooldown_s: float = Field(default=15.0, ge=0, le=3600)
     """Least wall time between two ETA-triggered re-plans of one vehicle (stops re-plan storms in a jam)."""
+    route_choice: RouteChoice = "model"
+    """How a route is chosen among the K candidates: ``model`` (the active models' Q-values), or,
+    as baselines for side-by-side evaluation, ``greedy`` (the best immediate reward under the
+    selected model's weights), ``fastest`` (the least ETA) or ``shortest`` (the least length)."""
     k: int = Field(default=4, ge=1, le=8)
     """Candidate paths scored per route when the request does not say."""
     state_namespace: str = Field(default="default", pattern=STATE_NAMESPACE_PATTERN)

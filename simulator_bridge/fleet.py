@@ -105,6 +105,9 @@ class FleetVehicle:
     last_angle: float | None = None
     """SUMO heading (degrees) at ``last_angle_time``, sampled on internal junction lanes too."""
     last_angle_time: float | None = None
+    last_edge: str | None = None
+    """The edge of the last telemetry sent, and when (simulation time)."""
+    last_report_time: float = -math.inf
     _pending: dict[str, Any] | None = field(default=None, repr=False)
 
     @property
@@ -142,9 +145,18 @@ class Fleet:
         *,
         bus: StateBus | None = None,
         timeout_s: float = 10.0,
+        telemetry_period_s: float = 0.0,
+        apply_replans: bool = True,
     ) -> None:
+        """``telemetry_period_s``: a vehicle reports when it enters an edge and then at most this
+        often (0: every step). ``apply_replans``: False records pushed plans without driving them
+        (a navigation app that plans once, at departure)."""
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if not telemetry_period_s >= 0:
+            raise ValueError(f"telemetry_period_s must be >= 0, got {telemetry_period_s}")
+        self.telemetry_period_s = float(telemetry_period_s)
+        self.apply_replans = bool(apply_replans)
         self.simulation = simulation
         self.base_url = base_url.rstrip("/")
         self.ws_url = "ws" + self.base_url.removeprefix("http")
@@ -169,14 +181,29 @@ class Fleet:
 
     # ---- vehicles ----------------------------------------------------------------------------
 
-    def add(self, vehicle_id: str, source: str, destination: str, *, driver_id: str | None = None) -> FleetVehicle:
-        """Ask the service for a route, open the vehicle's stream, and insert it into SUMO."""
+    def add(
+        self,
+        vehicle_id: str,
+        source: str,
+        destination: str,
+        *,
+        driver_id: str | None = None,
+        api_key: str | None = None,
+        type_id: str | None = None,
+    ) -> FleetVehicle:
+        """Ask the service for a route, open the vehicle's stream, and insert it into SUMO.
+
+        ``api_key`` is the vehicle's own key (default: the fleet's). A driver's routes need a key
+        bound to that driver: the service plans for no driver on an unbound key. ``type_id``: the
+        SUMO vehicle type (default: the scenario's type distribution).
+        """
         if vehicle_id in self.vehicles:
             raise FleetError(f"vehicle {vehicle_id!r} is already in the fleet; give each vehicle its own id")
         body: dict[str, Any] = {"source": source, "destination": destination, "vehicle_id": vehicle_id}
         if driver_id is not None:
             body["driver_id"] = driver_id
-        response = self.http.post("/v1/routes", json=body)
+        headers = self.headers if api_key is None else {"X-API-Key": api_key}
+        response = self.http.post("/v1/routes", json=body, headers=headers)
         if response.status_code != 200:
             raise FleetError(f"POST /v1/routes for {vehicle_id} answered {response.status_code}: {response.text[:300]}")
         answer = response.json()
@@ -194,9 +221,9 @@ class Fleet:
         )
         # Stream first, so that no plan pushed after the insertion can be missed.
         vehicle.connection = self._streams.enter_context(
-            connect(f"{self.ws_url}/v1/vehicles/{vehicle_id}/stream", additional_headers=self.headers, open_timeout=self.timeout_s)
+            connect(f"{self.ws_url}/v1/vehicles/{vehicle_id}/stream", additional_headers=headers, open_timeout=self.timeout_s)
         )
-        self.simulation.add_vehicle(vehicle_id, vehicle.route)
+        self.simulation.add_vehicle(vehicle_id, vehicle.route, type_id=type_id)
         self.vehicles[vehicle_id] = vehicle
         return vehicle
 
@@ -250,6 +277,10 @@ class Fleet:
         if edge.startswith(":"):
             return  # inside a junction: no edge to report, and SUMO takes new routes only on edges
         self._apply_pending(vehicle, edge)
+        now = self.simulation.sim_time
+        if edge == vehicle.last_edge and now - vehicle.last_report_time < self.telemetry_period_s:
+            return
+        vehicle.last_edge, vehicle.last_report_time = edge, now
         leader = libsumo.vehicle.getLeader(vid, HEADWAY_LOOKAHEAD_M)
         sample = {
             "edge": edge,
@@ -324,6 +355,9 @@ class Fleet:
         """Put the newest pushed plan into SUMO; the vehicle is on ``edge`` (not an internal one)."""
         message, vehicle._pending = vehicle._pending, None
         if message is None:
+            return
+        if not self.apply_replans:
+            vehicle.rejected.append((int(message["plan_id"]), "re-plans are not applied in this fleet"))
             return
         plan_id, edges = int(message["plan_id"]), list(message["route"]["route"]["edges"])
         if edge not in edges:

@@ -361,7 +361,10 @@ class Simulation:
         step_length: float = 1.0,
         seed: int = 0,
         extra_args: Sequence[str] = (),
+        demand_files: Sequence[Path] | None = None,
     ) -> None:
+        """``demand_files`` replaces the period's route and additional files (the closed-loop
+        evaluation writes its own per run); the period still sets the begin and end times."""
         if not step_length > 0:
             raise ValueError(f"step_length must be positive, got {step_length}")
         self.scenario = scenario
@@ -369,7 +372,7 @@ class Simulation:
         # Resolving these now makes a misspelled period fail before SUMO starts.
         self.begin_time = float(scenario.begin_time(period))
         self.end_time = float(scenario.end_time(period))
-        self.demand_files: list[Path] = [Path(p) for p in scenario.demand_files(period)]
+        self.demand_files: list[Path] = [Path(p) for p in (scenario.demand_files(period) if demand_files is None else demand_files)]
         self.network: RoadNetwork = scenario.network
         self.step_length = float(step_length)
         self.seed = int(seed)

@@ -37,9 +37,9 @@ from models.preferences import PreferenceVector
 from models.profiling import profile_trajectory_file
 from service.deps import JobsDep, NetworkDep, Principal, ProfilesDep, Resources, SettingsDep, VehicleAuth
 from service.errors import ProblemError
-from service.routers.routes import bounded, effective_preference
+from service.routers.routes import effective_preference
 from service.schemas import ID_PATTERN, JobPublic, PreferencesCreate, PreferencesPublic, TrajectoryResultPublic
-from service.stores.base import ProfileStore
+from service.stores.base import ProfileStore, bounded
 
 log = logging.getLogger("edgeroute.service.drivers")
 

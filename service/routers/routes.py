@@ -8,11 +8,9 @@ registered when the store is down; the route is still returned).
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import time
-from collections.abc import Awaitable
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any
 
 from fastapi import APIRouter
 
@@ -34,14 +32,13 @@ from service.deps import (
 )
 from service.errors import ProblemError
 from service.live_state import StateView
+from service.ownership import check_driver, driver_of_registered, use_vehicle
 from service.planner import RoutePlan
 from service.schemas import XY, LonLat, RouteCreate, RoutePublic
-from service.stores.base import ProfileStore, StoreUnavailableError, TripStore
+from service.stores.base import ProfileStore, TripStore, bounded
 
 if TYPE_CHECKING:  # the vehicles router imports this module
     from service.routers.vehicles import VehicleRuntime
-
-T = TypeVar("T")
 
 log = logging.getLogger("edgeroute.service.routes")
 
@@ -98,19 +95,6 @@ def effective_preference(profile: dict[str, Any] | None) -> PreferenceVector | N
     except (PreferenceError, TypeError, KeyError, ValueError) as exc:
         log.warning("ignoring an unusable stored profile of %s: %s", profile.get("driver_id"), exc)
     return None
-
-
-async def bounded(awaitable: Awaitable[T], timeout_s: float) -> T:
-    """Await a store call, giving up after ``timeout_s`` with StoreUnavailableError.
-
-    StoreUnavailableError is what a store raises when its backend fails, so callers handle a
-    backend that hangs exactly like one that is down (503, or a degraded answer), and a caller
-    that forgets the timeout cannot turn a slow Redis into a 500.
-    """
-    try:
-        return await asyncio.wait_for(awaitable, timeout=timeout_s)
-    except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
-        raise StoreUnavailableError(f"a store did not answer within {timeout_s:g} s; retry in a moment") from None
 
 
 async def load_profile(profiles: ProfileStore, driver_id: str | None, degraded: list[str], timeout_s: float) -> dict[str, Any] | None:
@@ -193,18 +177,25 @@ async def create_route(
     """Plan a route from ``source`` to ``destination`` for a driver (optional) on the live state.
 
     A vehicle key bound to a driver plans for that driver (``driver_id`` defaults to it and may not
-    name anyone else).
+    name anyone else); an unbound one plans for no driver. A ``vehicle_id`` is registered to the
+    key that names it first (``service.ownership``); another key naming it gets 403.
     """
     started = time.perf_counter()
-    driver_id = body.driver_id
-    if not principal.is_operator and principal.driver_id is not None:
-        if driver_id is not None and not principal.may_access_driver(driver_id):
-            raise ProblemError(403, f"this vehicle key belongs to another driver than {driver_id!r}", slug="forbidden")
-        driver_id = principal.driver_id
+    driver_id = check_driver(principal, body.driver_id)
     source, source_info = resolve_location(network, body.source)
     destination, destination_info = resolve_location(network, body.destination)
     degraded: list[str] = []
     timeout = 2 * settings.redis_timeout_s
+    register = body.vehicle_id is not None
+    if body.vehicle_id is not None:
+        try:
+            owner = await use_vehicle(principal, trips, body.vehicle_id, settings, register=True)
+        except (EdgerouteError, OSError) as exc:
+            # The owner cannot be checked: plan, but neither register the trip nor push to it.
+            degraded.append(f"trip not registered: the trip store did not answer ({type(exc).__name__})")
+            register = False
+        else:
+            driver_id = driver_of_registered(owner, body.vehicle_id, driver_id, principal)
     profile = await load_profile(profiles, driver_id, degraded, timeout)
     preference = effective_preference(profile)
     view = live.view()
@@ -216,7 +207,9 @@ async def create_route(
         driver=preference, k=body.k, threshold=settings.similarity_threshold, stale=view.stale,
     )  # fmt: skip
     answer = route_public(plan, source_info, destination_info, view, degraded)
-    if body.vehicle_id is not None:
+    if body.vehicle_id is not None and not register:
+        answer["trip"] = {"vehicle_id": body.vehicle_id, "plan_id": 0, "registered": False}
+    elif body.vehicle_id is not None:
         answer["trip"] = await register_trip(
             trips, vehicles, network, timeout, body.vehicle_id, driver_id, destination, plan, "initial", view, answer
         )

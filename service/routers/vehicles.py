@@ -44,9 +44,10 @@ from service import replan
 from service.cancellation import raise_if_cancelling
 from service.deps import PushDep, Resources, SettingsDep, TripsDep, VehicleAuth, VehiclesDep, authenticate, resources_of
 from service.errors import ProblemError, problem_body, status_of
-from service.routers.routes import bounded, effective_preference, junction_location, make_trip, plan_message, route_public
+from service.ownership import use_vehicle
+from service.routers.routes import effective_preference, junction_location, make_trip, plan_message, route_public
 from service.schemas import ID_PATTERN, XY, LonLat, TelemetryCreate, TelemetryPublic
-from service.stores.base import SubscriptionDroppedError, TripStore
+from service.stores.base import SubscriptionDroppedError, TripStore, bounded
 
 log = logging.getLogger("edgeroute.service.vehicles")
 
@@ -414,8 +415,11 @@ class VehicleRuntime:
 
 
 @router.post("/vehicles/{vehicle_id}/telemetry", response_model=TelemetryPublic, summary="Report one telemetry sample")
-async def post_telemetry(vehicle_id: VehicleIdPath, body: TelemetryCreate, principal: VehicleAuth, vehicles: VehiclesDep) -> dict[str, Any]:
+async def post_telemetry(
+    vehicle_id: VehicleIdPath, body: TelemetryCreate, principal: VehicleAuth, vehicles: VehiclesDep, trips: TripsDep, settings: SettingsDep
+) -> dict[str, Any]:
     """Runs the re-plan triggers; a re-plan is returned here and pushed to the vehicle's streams."""
+    await use_vehicle(principal, trips, vehicle_id, settings, register=False)
     return await vehicles.telemetry(vehicle_id, body)
 
 
@@ -425,6 +429,7 @@ async def get_trip(vehicle_id: VehicleIdPath, principal: VehicleAuth, trips: Tri
 
     A vehicle that reconnects reads this to learn the plan it may have missed.
     """
+    await use_vehicle(principal, trips, vehicle_id, settings, register=False)
     return await read_trip(trips, vehicle_id, 2 * settings.redis_timeout_s)
 
 
@@ -440,9 +445,19 @@ def _sse(message: dict[str, Any]) -> str:
     responses={200: {"content": {"text/event-stream": {}}}},
 )
 async def vehicle_events(
-    vehicle_id: VehicleIdPath, request: Request, principal: VehicleAuth, settings: SettingsDep, push: PushDep, runtime: VehiclesDep
+    vehicle_id: VehicleIdPath,
+    request: Request,
+    principal: VehicleAuth,
+    settings: SettingsDep,
+    push: PushDep,
+    runtime: VehiclesDep,
+    trips: TripsDep,
 ) -> StreamingResponse:
-    """Each plan is one ``event: plan`` whose ``data`` is a PlanPublic; comments keep the stream alive."""
+    """Each plan is one ``event: plan`` whose ``data`` is a PlanPublic; comments keep the stream alive.
+
+    Opening the stream registers an unregistered vehicle id to the key (``service.ownership``).
+    """
+    await use_vehicle(principal, trips, vehicle_id, settings, register=True)
     keepalive = settings.sse_keepalive_s
 
     async def stream() -> Any:
@@ -491,14 +506,18 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
     # The whole bundle, read here rather than through dependencies: a missing bundle or a bad key
     # must close the socket with 1008 before it is accepted, not raise, and the connection then
     # uses the settings, the push hub and the vehicle runtime for as long as it is open.
+    if not _VEHICLE_ID_RE.match(vehicle_id):
+        await websocket.close(code=1008, reason="bad vehicle id")
+        return
     try:
         resources = resources_of(websocket)
-        authenticate(websocket, resources.keys)
+        principal = authenticate(websocket, resources.keys)
+        await use_vehicle(principal, resources.stores.trips, vehicle_id, resources.settings, register=True)
     except ProblemError as exc:
         await websocket.close(code=1008, reason=str(exc.detail)[:120])
         return
-    if not _VEHICLE_ID_RE.match(vehicle_id):
-        await websocket.close(code=1008, reason="bad vehicle id")
+    except EdgerouteError as exc:  # the store did not answer: the owner cannot be checked
+        await websocket.close(code=1013, reason=str(exc)[:120])
         return
     await websocket.accept()
     settings = resources.settings

@@ -17,15 +17,19 @@ a returned dict never changes what is stored.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import math
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 from models.errors import EdgerouteError
 from models.keys import job_key
+
+
+T = TypeVar("T")
 
 
 class StoreUnavailableError(EdgerouteError):
@@ -50,6 +54,19 @@ class SubscriptionDroppedError(EdgerouteError):
     Raised by the subscription's iterator. The connection should be closed; the client
     reconnects and gets new plans from then on (plan ids tell it what it missed).
     """
+
+
+async def bounded(awaitable: Awaitable[T], timeout_s: float) -> T:
+    """Await a store call, giving up after ``timeout_s`` with StoreUnavailableError.
+
+    StoreUnavailableError is what a store raises when its backend fails, so callers handle a
+    backend that hangs exactly like one that is down (503, or a degraded answer), and a caller
+    that forgets the timeout cannot turn a slow Redis into a 500.
+    """
+    try:
+        return await asyncio.wait_for(awaitable, timeout=timeout_s)
+    except TimeoutError:  # asyncio.TimeoutError is TimeoutError since Python 3.11
+        raise StoreUnavailableError(f"a store did not answer within {timeout_s:g} s; retry in a moment") from None
 
 
 def encode_json(value: Any, what: str) -> str:
@@ -82,15 +99,16 @@ def check_job_id(job_id: str) -> str:
     return job_id
 
 
-def job_ttl_seconds(ttl_s: float) -> int:
-    """The lifetime both job stores give a record: ``ttl_s`` rounded up to whole seconds.
+def ttl_seconds(ttl_s: float) -> int:
+    """The lifetime both backends give an expiring record (a job, a vehicle's owner): ``ttl_s``
+    rounded up to whole seconds.
 
     Redis's ``SET ... EX`` takes whole seconds; rounding up (never down) means a record is never
     gone before ``ttl_s``, and the memory store rounds the same way so both expire alike.
     ValueError unless ``ttl_s`` is a finite number > 0.
     """
     if isinstance(ttl_s, bool) or not isinstance(ttl_s, (int, float)) or not math.isfinite(ttl_s) or ttl_s <= 0:
-        raise ValueError(f"job ttl must be a finite number of seconds > 0, got {ttl_s!r}")
+        raise ValueError(f"a ttl must be a finite number of seconds > 0, got {ttl_s!r}")
     return math.ceil(ttl_s)
 
 
@@ -226,8 +244,25 @@ class BundleRegistry(Protocol):
         ...
 
 
+@dataclass(frozen=True)
+class VehicleOwner:
+    """Who registered a vehicle id: the key (``Principal.key_id``, a digest, never the key) and
+    the driver it planned for. Only that key (or an operator) may use the vehicle's routes."""
+
+    key_id: str
+    driver_id: str | None
+
+    def to_json(self) -> str:
+        return json.dumps({"key_id": self.key_id, "driver_id": self.driver_id}, separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> "VehicleOwner":
+        data = json.loads(text)
+        return cls(key_id=str(data["key_id"]), driver_id=data.get("driver_id"))
+
+
 class TripStore(Protocol):
-    """A vehicle's current trip: its planned route, plan id, driver and destination."""
+    """A vehicle's current trip: its planned route, plan id, driver and destination; and its owner."""
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None: ...
 
@@ -247,13 +282,26 @@ class TripStore(Protocol):
         """A strictly increasing plan id per vehicle (survives across workers)."""
         ...
 
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
+        """Make ``owner`` the vehicle's owner unless it has one; the owner of record either way.
+
+        The first claim wins, across workers (one atomic step). Each claim and each ``owner`` read
+        keeps the record for ``ttl_s`` more (rounded up, see ``ttl_seconds``), so an id that nobody
+        uses for that long is free again. ValueError for a bad id or a ttl that is not > 0.
+        """
+        ...
+
+    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
+        """The vehicle's owner (its lifetime renewed for ``ttl_s``), or None when it has none."""
+        ...
+
 
 class JobStore(Protocol):
     """States of background jobs (trajectory profiling), each kept for a limited time.
 
     A record is the job's whole state (status, times, and its result or error); each ``put``
     replaces it and starts its lifetime again (``ttl_s``, rounded up to whole seconds, see
-    ``job_ttl_seconds``). Once that has passed ``get`` returns None, as for an id never stored,
+    ``ttl_seconds``). Once that has passed ``get`` returns None, as for an id never stored,
     and the record's memory is freed (Redis expires the key; the memory store prunes on put).
     ValueError for a job id that is empty or has ':' or whitespace, or a ttl that is not > 0.
     """

@@ -19,15 +19,17 @@ import time
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
+from models.keys import vehicle_owner_key
 from service.stores.base import (
     BundleConflictError,
     BundleRecord,
     SubscriptionDroppedError,
     UnknownBundleError,
+    VehicleOwner,
     check_id,
     check_job_id,
     encode_json,
-    job_ttl_seconds,
+    ttl_seconds,
     trip_plan_id,
 )
 
@@ -61,9 +63,11 @@ class MemoryProfileStore:
 
 
 class MemoryTripStore:
-    """Trips in a dict of JSON strings, and a plan-id counter per vehicle that outlives its trips."""
+    """Trips in a dict of JSON strings, a plan-id counter per vehicle that outlives its trips, and
+    each vehicle's owner in ``ExpiringTexts`` (on ``clock``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
+        self._owners = ExpiringTexts(clock)
         self._trips: dict[str, str] = {}
         self._trip_plan_ids: dict[str, int] = {}  # plan id of each stored trip, so put need not decode it
         self._plan_ids: dict[str, int] = {}
@@ -93,48 +97,84 @@ class MemoryTripStore:
         self._plan_ids[vehicle_id] = plan_id
         return plan_id
 
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
+        vehicle_owner_key(vehicle_id)  # refuses exactly the ids the Redis store cannot name
+        lifetime = ttl_seconds(ttl_s)
+        # No await between the read and the write: the first claim wins, as with SET NX.
+        text = self._owners.get(vehicle_id) or owner.to_json()
+        self._owners.put(vehicle_id, text, lifetime)
+        return VehicleOwner.from_json(text)
+
+    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
+        vehicle_owner_key(vehicle_id)
+        lifetime = ttl_seconds(ttl_s)
+        text = self._owners.get(vehicle_id)
+        if text is None:
+            return None
+        self._owners.put(vehicle_id, text, lifetime)
+        return VehicleOwner.from_json(text)
+
+
+class ExpiringTexts:
+    """Texts by key, each with an expiry on ``clock``, and a heap of expiries for pruning.
+
+    ``get`` hides an expired text at once; ``put`` frees every text that has expired, popping the
+    heap only as far as the first one still alive, so a put costs O(log n) however many are kept.
+    A replaced or refreshed text leaves its old heap entry behind, which is skipped (its expiry is
+    not the text's) when it comes up.
+    """
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self._clock = clock
+        self._texts: dict[str, tuple[str, float]] = {}  # key -> (text, expiry on the clock)
+        self._expiries: list[tuple[float, str]] = []  # heap of (expiry, key), stale entries included
+
+    def put(self, key: str, text: str, lifetime_s: int) -> None:
+        now = self._clock()
+        self._prune(now)
+        expiry = now + lifetime_s
+        self._texts[key] = (text, expiry)
+        heapq.heappush(self._expiries, (expiry, key))
+
+    def get(self, key: str) -> str | None:
+        entry = self._texts.get(key)
+        if entry is None or entry[1] <= self._clock():
+            return None
+        return entry[0]
+
+    def __len__(self) -> int:
+        return len(self._texts)
+
+    def _prune(self, now: float) -> None:
+        while self._expiries and self._expiries[0][0] <= now:
+            expiry, key = heapq.heappop(self._expiries)
+            entry = self._texts.get(key)
+            if entry is not None and entry[1] == expiry:
+                del self._texts[key]
+
 
 class MemoryJobStore:
-    """Job records in a dict of (JSON, expiry time), with a heap of expiries for pruning.
+    """Job records as JSON in ``ExpiringTexts``.
 
     Times come from ``clock`` (``time.monotonic`` unless a test passes its own), so expiry does
-    not follow changes of the wall clock. ``get`` hides an expired record at once; ``put`` frees
-    every record that has expired, popping the heap only as far as the first one still alive, so
-    a put costs O(log n) however many jobs are kept. A replaced record leaves its old heap entry
-    behind, which is skipped (its expiry is not the record's) when it comes up.
+    not follow changes of the wall clock.
     """
 
     def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
-        self._clock = clock
-        self._jobs: dict[str, tuple[str, float]] = {}  # job id -> (record JSON, expiry on the clock)
-        self._expiries: list[tuple[float, str]] = []  # heap of (expiry, job id), stale entries included
+        self._jobs = ExpiringTexts(clock)
 
     async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
         check_job_id(job_id)
-        lifetime = job_ttl_seconds(ttl_s)
-        text = encode_json(record, f"record of job {job_id!r}")
-        now = self._clock()
-        self._prune(now)
-        expiry = now + lifetime
-        self._jobs[job_id] = (text, expiry)
-        heapq.heappush(self._expiries, (expiry, job_id))
+        lifetime = ttl_seconds(ttl_s)
+        self._jobs.put(job_id, encode_json(record, f"record of job {job_id!r}"), lifetime)
 
     async def get(self, job_id: str) -> dict[str, Any] | None:
-        entry = self._jobs.get(check_job_id(job_id))
-        if entry is None or entry[1] <= self._clock():
-            return None
-        return json.loads(entry[0])
+        text = self._jobs.get(check_job_id(job_id))
+        return None if text is None else json.loads(text)
 
     def __len__(self) -> int:
         """Records held, the expired ones not yet pruned included (for tests)."""
         return len(self._jobs)
-
-    def _prune(self, now: float) -> None:
-        while self._expiries and self._expiries[0][0] <= now:
-            expiry, job_id = heapq.heappop(self._expiries)
-            entry = self._jobs.get(job_id)
-            if entry is not None and entry[1] == expiry:
-                del self._jobs[job_id]
 
 
 class MemoryBundleRegistry:

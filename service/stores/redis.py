@@ -54,6 +54,7 @@ from models.keys import (
     push_channel_pattern,
     trips_key,
     vehicle_of_push_channel,
+    vehicle_owner_key,
 )
 from service.cancellation import raise_if_cancelling
 from service.stores.base import (
@@ -61,9 +62,10 @@ from service.stores.base import (
     BundleRecord,
     StoreUnavailableError,
     UnknownBundleError,
+    VehicleOwner,
     check_id,
     encode_json,
-    job_ttl_seconds,
+    ttl_seconds,
     trip_plan_id,
 )
 from service.stores.memory import DEFAULT_PUSH_QUEUE_SIZE, LocalFanoutHub, check_poll
@@ -216,6 +218,22 @@ class RedisTripStore:
             self._backend.client.hincrby(self._plan_ids_key, check_id(vehicle_id, "vehicle id"), 1)
         ))
 
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
+        key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
+        lifetime = ttl_seconds(ttl_s)
+        # One transaction: SET NX keeps the first owner, GETEX reads it back and renews it; a
+        # retried transaction claims nothing new.
+        pipe = self._backend.client.pipeline(transaction=True)
+        pipe.set(key, owner.to_json(), nx=True, ex=lifetime)
+        pipe.getex(key, ex=lifetime)
+        _, text = await self._backend.call(pipe.execute())
+        return VehicleOwner.from_json(text)
+
+    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
+        key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
+        text = await self._backend.call(self._backend.client.getex(key, ex=ttl_seconds(ttl_s)))
+        return None if text is None else VehicleOwner.from_json(text)
+
 
 class RedisJobStore:
     """Job records, one string key per job (JSON), each written with its expiry (``SET ... EX``)."""
@@ -228,7 +246,7 @@ class RedisJobStore:
 
     async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
         key = self._key(job_id)
-        lifetime = job_ttl_seconds(ttl_s)
+        lifetime = ttl_seconds(ttl_s)
         text = encode_json(record, f"record of job {job_id!r}")
         # One command: the value and its expiry land together, and a retried SET just writes them again.
         await self._backend.call(self._backend.client.set(key, text, ex=lifetime))

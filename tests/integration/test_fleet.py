@@ -39,6 +39,8 @@ from simulator_bridge.state_bus import RedisStateBus
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_BUNDLES = REPO / "bundles" / "default"
 VEHICLE_KEY = "fleet-vehicle-key-0123456789"
+#: One key per driver: a route for a driver needs a key bound to that driver.
+DRIVER_KEYS = {f"driver-{n}": f"fleet-driver-{n}-key-0123456789" for n in range(3)} | {"alice": "fleet-alice-key-0123456789"}
 OPERATOR_KEY = "fleet-operator-key-0123456789"
 OPERATOR = {"X-API-Key": OPERATOR_KEY}
 # The architecture simulator_bridge/training.py trains by default (bench/planner.py uses it too).
@@ -81,7 +83,8 @@ def bundles_for(network: RoadNetwork, tmp: Path) -> Path:
 def serving_env(scenario_dir: Path, bundles_dir: Path, redis_url: str, namespace: str, **extra: str) -> dict[str, str]:
     """Environment of an edge-node ``edgeroute serve`` on this test's Redis and keys."""
     return edge_node_env(
-        scenario_dir, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY, **extra
+        scenario_dir, bundles_dir, redis_url, namespace, operator_key=OPERATOR_KEY,
+        vehicle_key=",".join([VEHICLE_KEY, *(f"{key}={driver}" for driver, key in DRIVER_KEYS.items())]), **extra
     )
 
 
@@ -132,7 +135,7 @@ def drive_the_fleet(default_scenario_dir: Path, network: RoadNetwork, bus: Redis
     with Simulation(scenario, "afternoon") as simulation, ServiceProcess(env) as service, Fleet(simulation, service.url, VEHICLE_KEY, bus=bus) as fleet:
         service.start(ready_timeout_s=30.0, on_wait=lambda: bridge_tick(fleet))
         for n, (source, destination) in enumerate(far_apart_pairs(network, 3)):
-            fleet.add(f"car-{n}", source, destination, driver_id=f"driver-{n}")
+            fleet.add(f"car-{n}", source, destination, driver_id=f"driver-{n}", api_key=DRIVER_KEYS[f"driver-{n}"])
         for vehicle in fleet.vehicles.values():
             snapshot = vehicle.initial["snapshot"]
             assert snapshot["stale"] is False and snapshot["seq"] > 0  # planned on the bridge's live state
@@ -181,7 +184,7 @@ def drive_the_fleet(default_scenario_dir: Path, network: RoadNetwork, bus: Redis
                 assert vehicle.route == vehicle.initial["route"]["edges"]
 
         with httpx.Client(base_url=service.url, timeout=10) as client:
-            trip = client.get("/v1/vehicles/car-0/trip", headers={"X-API-Key": VEHICLE_KEY}).json()
+            trip = client.get("/v1/vehicles/car-0/trip", headers={"X-API-Key": DRIVER_KEYS["driver-0"]}).json()
             assert trip["plan_id"] == plan["plan_id"] and trip["reason"] == "deviation" and trip["edges"] == edges
             metrics = client.get("/metrics").text
         assert re.search(r'^edgeroute_replans_total\{[^}]*reason="deviation"[^}]*\} 1$', metrics, re.M), metrics

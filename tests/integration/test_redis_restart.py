@@ -17,6 +17,7 @@ from typing import Any
 import httpx
 import pytest
 from test_fleet import (
+    DRIVER_KEYS,
     OPERATOR,
     VEHICLE_KEY,
     bridge_tick,
@@ -33,7 +34,8 @@ from simulator_bridge.simulation import Simulation
 from simulator_bridge.state_bus import RedisStateBus
 from tests.conftest import PersistentRedis
 
-VEHICLE = {"X-API-Key": VEHICLE_KEY}
+#: The routes below plan for alice, so they need her key.
+VEHICLE = {"X-API-Key": DRIVER_KEYS["alice"]}
 PREFERENCE = {"road_type": "straight", "lanes": "one", "complexity": "simple", "traffic": "low"}
 STALE_AFTER_S = 2.0
 REDIS_TIMEOUT_S = 0.25

@@ -276,14 +276,14 @@ def test_an_sse_response_that_is_never_sent_holds_no_subscription(api: Api) -> N
     async def open_and_drop() -> tuple[int, bool]:
         # What Starlette does when the client is gone before the response starts: the handler
         # returned, its body iterator is never iterated.
-        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources.settings, push, runtime)  # type: ignore[arg-type]
+        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources.settings, push, runtime, api.resources.stores.trips)  # type: ignore[arg-type]
         del response
         return push.subscriber_count("car-gone"), "car-gone" in runtime.streaming
 
     assert api.client.portal.call(open_and_drop) == (0, False)  # type: ignore[union-attr]
 
     async def read_first_chunk_then_close() -> tuple[tuple[int, bool], tuple[int, bool]]:
-        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources.settings, push, runtime)  # type: ignore[arg-type]
+        response = await vehicle_events("car-gone", None, Principal("vehicle"), api.resources.settings, push, runtime, api.resources.stores.trips)  # type: ignore[arg-type]
         body = response.body_iterator
         assert "connected" in await anext(body)  # type: ignore[call-overload]
         while_open = push.subscriber_count("car-gone"), "car-gone" in runtime.streaming

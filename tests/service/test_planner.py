@@ -556,3 +556,31 @@ def test_generic_bundle_that_weighs_satisfaction_without_a_vector_is_refused(net
     manifest = loaded.manifest.model_copy(update={"reward_weights": loaded.manifest.reward_weights.model_copy(update={"satisfaction": 0.2, "time": 0.5})})
     with pytest.raises(BundleError, match="weighs driver satisfaction"):
         ActiveModel.from_bundle(LoadedBundle(manifest=manifest, state_dict=loaded.state_dict, sha256=loaded.sha256))
+
+
+def test_baseline_route_choices_pick_by_eta_length_and_immediate_reward(network: RoadNetwork, models: ModelSet) -> None:
+    generic = models.select(None)[0]
+    snapshot = busy_snapshot(network, seed=11)
+    planners = {choice: Planner(network, k=4, choice=choice) for choice in ("model", "greedy", "fastest", "shortest")}
+    shortest_differed = 0
+    for source, destination in routable_pairs(network, 12, seed=5):
+        plans = {choice: p.plan(source, destination, snapshot, models) for choice, p in planners.items()}
+        for choice, plan in plans.items():
+            check_route(network, plan, source, destination)
+            chosen = [c for c in plan.candidates if c["chosen"]]
+            assert len(chosen) == 1 and chosen[0]["edges"] == plan.edges
+        model_plan = plans["model"]
+        assert model_plan.candidates[int(np.argmax([c["q_value"] for c in model_plan.candidates]))]["chosen"]
+        assert plans["fastest"].eta == min(c["eta"] for c in plans["fastest"].candidates)
+        assert plans["shortest"].length_m == min(c["length_m"] for c in plans["shortest"].candidates)
+        shortest = Planner(network).generator.shortest_distance(source, destination, snapshot)
+        assert plans["shortest"].length_m == pytest.approx(shortest.length_m)
+        greedy = plans["greedy"]
+        paths = planners["greedy"].generator.candidates(source, destination, snapshot, 4)
+        totals = candidate_rewards(generic.reward_weights, network, snapshot, paths, ideal_time=greedy.best_ideal_time)
+        assert greedy.edges == paths[int(np.argmax(totals))].edge_ids(network)
+        shortest_differed += plans["shortest"].edges != plans["fastest"].edges
+    # The choices are not all the same route: on a busy snapshot the shortest is often not the fastest.
+    assert shortest_differed > 0
+    with pytest.raises(ValueError, match="route choice must be one of"):
+        Planner(network, choice="random")  # type: ignore[arg-type]

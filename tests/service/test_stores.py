@@ -25,8 +25,9 @@ from service.stores.base import (
     StoreUnavailableError,
     SubscriptionDroppedError,
     UnknownBundleError,
+    VehicleOwner,
 )
-from service.stores.memory import MemoryJobStore
+from service.stores.memory import MemoryJobStore, MemoryTripStore
 from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port
 
@@ -177,6 +178,52 @@ async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: Op
     assert outcomes[order.index(9)] is True
 
 
+# ---- vehicle owners -----------------------------------------------------------------------------
+
+ALICE_OWNER = VehicleOwner(key_id="a" * 32, driver_id="alice")
+OTHER_OWNER = VehicleOwner(key_id="b" * 32, driver_id=None)
+
+
+async def test_the_first_claim_of_a_vehicle_wins_across_workers(open_test_stores: OpenStores) -> None:
+    worker_a = await open_test_stores()
+    worker_b = worker_a if worker_a.backend == "memory" else await open_test_stores()
+    assert await worker_a.trips.owner("veh-1", DAY_S) is None
+    claims = await asyncio.gather(*(
+        (worker_a if n % 2 else worker_b).trips.claim("veh-1", ALICE_OWNER if n == 0 else OTHER_OWNER, DAY_S) for n in range(6)
+    ))
+    # Whoever came first, every claim answers the same owner, and it is one of the claimants.
+    assert len(set(claims)) == 1 and claims[0] in (ALICE_OWNER, OTHER_OWNER)
+    assert await worker_b.trips.owner("veh-1", DAY_S) == claims[0]
+    # Owners are per vehicle, and a trip's deletion leaves the owner.
+    assert await worker_a.trips.claim("veh-2", OTHER_OWNER, DAY_S) == OTHER_OWNER
+    await worker_a.trips.put("veh-2", {"plan_id": 1, "edges": ["e1"]})
+    await worker_a.trips.delete("veh-2")
+    assert await worker_a.trips.owner("veh-2", DAY_S) == OTHER_OWNER
+
+
+async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(stores: Stores) -> None:
+    if stores.backend == "memory":
+        now = [1_000.0]
+        trips: Any = MemoryTripStore(clock=lambda: now[0])
+
+        async def elapse(seconds: float) -> None:
+            now[0] += seconds
+    else:
+        trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
+    assert await trips.claim("veh-1", ALICE_OWNER, 1) == ALICE_OWNER
+    assert await trips.claim("veh-9", ALICE_OWNER, 2) == ALICE_OWNER
+    await elapse(0.6)
+    assert await trips.owner("veh-9", 2) == ALICE_OWNER  # a read renews the lifetime (2 s from now)
+    await elapse(0.8)
+    assert await trips.owner("veh-1", 1) is None
+    assert await trips.claim("veh-1", OTHER_OWNER, DAY_S) == OTHER_OWNER
+    assert await trips.owner("veh-9", 2) == ALICE_OWNER  # 1.4 s after its first claim, renewed at 0.6 s
+    with pytest.raises(ValueError, match="a ttl must be"):
+        await trips.claim("veh-3", ALICE_OWNER, 0)
+    with pytest.raises(ValueError):
+        await trips.claim("bad id", ALICE_OWNER, DAY_S)
+
+
 # ---- jobs ---------------------------------------------------------------------------------------
 
 Elapse = Callable[[float], Awaitable[None]]
@@ -240,7 +287,7 @@ async def test_bad_job_ids_ttls_and_records_are_refused_and_nothing_is_stored(st
         with pytest.raises(ValueError, match="job id"):
             await jobs.get(bad)
     for ttl in (0, -1.0, float("nan"), float("inf"), True):
-        with pytest.raises(ValueError, match="job ttl"):
+        with pytest.raises(ValueError, match="a ttl must be"):
             await jobs.put(JOB_ID, {"status": "pending"}, ttl)
     with pytest.raises(ValueError, match=f"record of job '{JOB_ID}'.*strict JSON"):
         await jobs.put(JOB_ID, {"created_at": float("nan")}, DAY_S)
