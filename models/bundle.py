@@ -185,17 +185,31 @@ def _read_members(data: bytes) -> tuple[bytes, bytes]:
                     f"bundle member {name} uses zip compression method {infos[name].compress_type}, which this "
                     "node cannot read; write the archive with deflate or no compression (as save_bundle does)"
                 )
-        return _read_member(zf, MANIFEST_NAME), _read_member(zf, WEIGHTS_NAME)
+        return _read_member(zf, MANIFEST_NAME, MAX_MANIFEST_BYTES), _read_member(zf, WEIGHTS_NAME, MAX_WEIGHTS_BYTES)
 
 
 # Bit 0 of a zip entry's general-purpose flags marks it encrypted (PKWARE APPNOTE 4.4.4).
 _ZIP_ENCRYPTED_FLAG = 0x1
-_READABLE_COMPRESSION = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA})
+# Deflate and stored only: zipfile streams deflate in bounded pieces, but hands a bzip2 or LZMA
+# member's compressed chunks to the decompressor whole, and a few kilobytes of bzip2 can expand to
+# gigabytes in one call, whatever the reader asks for.
+_READABLE_COMPRESSION = frozenset({zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED})
 
 
-def _read_member(zf: zipfile.ZipFile, name: str) -> bytes:
+def _read_member(zf: zipfile.ZipFile, name: str, limit: int) -> bytes:
+    """The member's bytes, read as a stream and refused past ``limit``: the sizes in the archive's
+    directory are the uploader's word, and a bomb that understates them would otherwise be
+    decompressed whole into memory before any check."""
     try:
-        return zf.read(name)
+        chunks: list[bytes] = []
+        size = 0
+        with zf.open(name) as member:
+            while chunk := member.read(min(1 << 20, limit + 1 - size)):
+                chunks.append(chunk)
+                size += len(chunk)
+                if size > limit:
+                    raise BundleError(f"{name} decompresses to more than {limit} bytes (the limit); the archive understates its size")
+        return b"".join(chunks)
     # A damaged member surfaces as whatever its decompressor raises (zlib.error for deflate,
     # LZMAError, OSError for bzip2), a CRC or header mismatch as BadZipFile; RuntimeError and
     # NotImplementedError are zipfile's answer to an encryption flag or a compression method it
@@ -213,8 +227,12 @@ def _parse_manifest(raw: bytes) -> BundleManifest:
         doc = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BundleError(f"manifest.json is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise BundleError("manifest.json nests too deeply to read; a manifest is a flat object of a few levels") from None
     try:
         return BundleManifest.model_validate(doc)
+    except RecursionError:
+        raise BundleError("manifest.json nests too deeply to validate; a manifest is a flat object of a few levels") from None
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "manifest"

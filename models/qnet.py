@@ -49,9 +49,16 @@ from models.features import (
 )
 
 
+#: Largest value of each size field of ``QNetConfig`` (far above any trained network's: the
+#: shipped ones use 64 and 3 layers), so that an uploaded manifest cannot make the node build a
+#: network that takes minutes or gigabytes.
+ARCHITECTURE_CAPS = {"node_features": 256, "edge_features": 256, "candidate_features": 64, "hidden_size": 1024, "num_layers": 16, "head_hidden": 4096}
+
+
 @dataclass(frozen=True)
 class QNetConfig:
     """Architecture of ``RouteQNetwork``; recorded in a model bundle's manifest."""
+
 
     node_features: int = NUM_NODE_FEATURES
     """Width of ``GraphFeatures.node_x`` (``models.features.NODE_FEATURES``)."""
@@ -75,13 +82,13 @@ class QNetConfig:
     features. False: the MLP's output is the whole Q-value."""
 
     def __post_init__(self) -> None:
-        for name in ("node_features", "edge_features", "hidden_size", "num_layers", "head_hidden"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"QNetConfig.{name} must be a positive integer, got {value!r}")
-        value = self.candidate_features
-        if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-            raise ValueError(f"QNetConfig.candidate_features must be a non-negative integer, got {value!r}")
+        # The caps come first, before anything is built: a bundle's manifest names these, and a
+        # network of 20,000 layers or a 10^6-wide layer costs minutes of CPU even without storage.
+        for name in ("node_features", "edge_features", "hidden_size", "num_layers", "head_hidden", "candidate_features"):
+            value, cap = getattr(self, name), ARCHITECTURE_CAPS[name]
+            low = 0 if name == "candidate_features" else 1
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= cap:
+                raise ValueError(f"QNetConfig.{name} must be an integer from {low} to {cap}, got {value!r}")
         if not (isinstance(self.path_sum_scale, (int, float)) and self.path_sum_scale > 0):
             raise ValueError(f"QNetConfig.path_sum_scale must be positive, got {self.path_sum_scale!r}")
         if not isinstance(self.q_adds_immediate_reward, bool):

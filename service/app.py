@@ -132,6 +132,42 @@ class BodyLimitMiddleware:
         await response(scope, receive, send)
 
 
+class AdmissionMiddleware:
+    """At most ``limit`` HTTP requests of this worker in progress; the next get 503 + Retry-After at once.
+
+    Under overload a queue only grows: requests wait until their clients have given up, and the
+    worker spends its CPU on answers nobody reads. Shedding the excess at the door keeps the
+    admitted ones fast. Probes (/healthz, /readyz, /metrics) and event streams, which stay open
+    for as long as their client listens, are not counted.
+    """
+
+    def __init__(self, app: ASGIApp, *, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+        self.in_flight = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or path in _UNCOUNTED_PATHS or path.endswith("/events"):
+            await self.app(scope, receive, send)
+            return
+        if self.in_flight >= self.limit:
+            response = problem_response(
+                503, f"this node is at its limit of {self.limit} requests in progress; retry in a moment",
+                slug="overloaded", instance=path, headers={"Retry-After": "1"},
+            )  # fmt: skip
+            await response(scope, receive, send)
+            return
+        self.in_flight += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.in_flight -= 1
+
+
+_UNCOUNTED_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+
+
 # ---- resources --------------------------------------------------------------------------------
 
 
@@ -363,6 +399,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.resources = None
     install_error_handlers(app)
+    # Added first, so it runs inside the body limit, whose status counts then include its 503s.
+    app.add_middleware(AdmissionMiddleware, limit=settings.max_in_flight)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, max_upload_bytes=settings.max_upload_bytes)
     for module in (routes, drivers, vehicles, models_router, ops):
         app.include_router(module.router)

@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "service.commands.bridge",
     "service.commands.train",
     "service.commands.evaluate",
+    "service.commands.fleet",
     "service.commands.drivers",
     "service.commands.serve",
 )

@@ -1,29 +1,40 @@
-"""Who may use a vehicle id: the key that registered it first, and operators.
+"""Who may use a vehicle id: the key that registered it, and operators.
 
-A vehicle key registers a vehicle id by using it first (a route with its ``vehicle_id``, or a
-stream opened on it); the id then belongs to that key and to the driver the key is bound to, for
-``Settings.vehicle_owner_ttl_s`` after its last use. Every vehicle route checks it here: another
-vehicle key gets 403, whatever the route. Operators use every vehicle without registering it, but
-plan only for the driver a registered vehicle belongs to.
+A key registers a vehicle id by using it first: a route naming its ``vehicle_id``, or a stream
+opened on it. The id then belongs to that key, and to the driver the route was planned for, for
+``Settings.vehicle_owner_ttl_s`` after its last use by that key (a route, telemetry over HTTP, an
+open stream, which renews it while it stays open). Every vehicle route checks it here, and another
+vehicle key gets 403 whatever the route. An id that an operator registers (planning for a vehicle
+nobody holds) is reachable by operators only. Operators use every vehicle without renewing it, plan
+a registered vehicle only for its driver, and release an id with ``DELETE /v1/vehicles/{id}``.
+
+A registration that finds the id free deletes whatever trip a former owner left under it, so the
+new owner never reads, re-plans or is pushed a trip that is not its own.
 """
 
 from __future__ import annotations
 
+import asyncio
+from typing import Protocol
+
+from models.errors import EdgerouteError
 from service.deps import Principal
 from service.errors import ProblemError
 from service.settings import Settings
 from service.stores.base import TripStore, VehicleOwner, bounded
 
 
-def _forbidden(vehicle_id: str) -> ProblemError:
-    return ProblemError(
-        403,
-        f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
-        slug="forbidden",
-    )
+#: How often, at most, an open stream renews its vehicle id and checks it is still its key's.
+HOLD_CHECK_MAX_S = 60.0
 
 
-def _no_trip(vehicle_id: str) -> ProblemError:
+class _Forgetting(Protocol):
+    """The per-worker vehicle runtime: what this worker remembers about a vehicle."""
+
+    def forget(self, vehicle_id: str) -> None: ...
+
+
+def no_trip(vehicle_id: str) -> ProblemError:
     return ProblemError(404, f"vehicle {vehicle_id!r} has no trip; POST /v1/routes with its vehicle_id first", slug="no-trip")
 
 
@@ -44,38 +55,70 @@ def check_driver(principal: Principal, driver_id: str | None) -> str | None:
     return principal.driver_id
 
 
-async def use_vehicle(principal: Principal, trips: TripStore, vehicle_id: str, settings: Settings, *, register: bool) -> VehicleOwner | None:
+async def use_vehicle(
+    principal: Principal,
+    trips: TripStore,
+    vehicle_id: str,
+    settings: Settings,
+    *,
+    register: bool,
+    driver_id: str | None = None,
+    runtime: _Forgetting | None = None,
+) -> VehicleOwner | None:
     """Check that ``principal`` may use ``vehicle_id``; its owner of record (None: unregistered).
 
-    ``register`` makes a vehicle key the owner of an id nobody holds (routes and streams do;
-    reading a trip or sending telemetry does not, since both need a trip first: 404 until then).
-    403 for another key's vehicle; 503 (StoreUnavailableError) when the store does not answer.
+    ``register`` (routes and streams) makes the caller the owner of an id nobody holds, for
+    ``driver_id`` (a vehicle key's own driver when None), and clears what a former owner left under
+    it (the store deletes the trip with the claim; ``runtime`` forgets this worker's state). Without it (reading a trip,
+    telemetry) an unregistered id is 404 for vehicle keys, as it has no trip of theirs.
+    403 for another key's vehicle; StoreUnavailableError (503) when the store does not answer.
     """
     timeout_s = 2 * settings.redis_timeout_s
     ttl_s = settings.vehicle_owner_ttl_s
-    if register and not principal.is_operator:
-        owner: VehicleOwner | None = await bounded(trips.claim(vehicle_id, principal.as_owner(), ttl_s), timeout_s)
+    if register:
+        claimant = VehicleOwner(key_id=principal.key_id, driver_id=driver_id if principal.is_operator else principal.driver_id)
+        owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
+        if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
+            runtime.forget(vehicle_id)
     else:
-        owner = await bounded(trips.owner(vehicle_id, ttl_s), timeout_s)
-    if owner is None:
-        if principal.is_operator or register:
-            return None
-        raise _no_trip(vehicle_id)
+        # An operator's look does not keep an id registered: only its owner's use does.
+        owner = await bounded(trips.owner(vehicle_id, None if principal.is_operator else ttl_s), timeout_s)
+        if owner is None:
+            if principal.is_operator:
+                return None
+            raise no_trip(vehicle_id)
     if not principal.owns(owner):
-        raise _forbidden(vehicle_id)
+        raise ProblemError(
+            403,
+            f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
+            slug="forbidden",
+        )
     return owner
 
 
-def driver_of_registered(owner: VehicleOwner | None, vehicle_id: str, driver_id: str | None, principal: Principal) -> str | None:
-    """The driver of a route for a registered vehicle: its owner's; 409 when an operator names another."""
+async def hold_vehicle(principal: Principal, trips: TripStore, vehicle_id: str, settings: Settings) -> None:
+    """For an open stream: renew the id for its key now and then, and return (by raising the 403
+    or 404 problem) once it is no longer that key's. A store that does not answer is tried again."""
+    period_s = min(HOLD_CHECK_MAX_S, settings.vehicle_owner_ttl_s / 3)
+    while True:
+        await asyncio.sleep(period_s)
+        try:
+            await use_vehicle(principal, trips, vehicle_id, settings, register=False)
+        except ProblemError:
+            raise
+        except EdgerouteError:
+            continue
+
+
+def driver_of_registered(owner: VehicleOwner | None, vehicle_id: str, driver_id: str | None) -> str | None:
+    """The driver a route for a registered vehicle is planned for: the one it was registered for.
+
+    409 when the request names another (an operator naming a driver, or a vehicle key whose bound
+    driver changed in the node's configuration since it registered the id).
+    """
     if owner is None:
         return driver_id
     if driver_id is not None and driver_id != owner.driver_id:
-        raise ProblemError(
-            409,
-            f"vehicle {vehicle_id!r} is registered for {'driver ' + repr(owner.driver_id) if owner.driver_id else 'no driver'};"
-            f" plan for that driver or use another vehicle id",
-            slug="conflict",
-        )
-    return owner.driver_id if principal.is_operator else driver_id
-
+        registered = f"driver {owner.driver_id!r}" if owner.driver_id else "no driver"
+        raise ProblemError(409, f"vehicle {vehicle_id!r} is registered for {registered}; plan for that driver or use another vehicle id", slug="conflict")
+    return owner.driver_id

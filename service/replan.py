@@ -29,6 +29,9 @@ than the margin, so the first condition alone would fire again on every snapshot
 remaining route to have become worse than planned by the margin makes each re-plan reset the
 reference. A trip without ``edge_times`` is judged by the first condition alone.
 
+An ETA re-plan is pushed only when its route saves more than ``Settings.replan_min_gain`` of the
+remaining route's ETA on the same snapshot (``faster_enough``).
+
 **Behaviour** (``behaviour_diverges``): the live estimate (``models.behaviour.BehaviourEstimator``
 fed with the vehicle's telemetry) labels the last window aggressive, the window is long enough to
 be trusted (``ready``), and the driver's stored profile expects normal driving on the current road
@@ -144,6 +147,16 @@ def eta_degraded(
     if not eta > ideal * (1.0 + margin):
         return False
     return planned_eta is None or eta > planned_eta * (1.0 + margin)
+
+
+def faster_enough(new_eta_s: float, current_eta_s: float, min_gain: float) -> bool:
+    """Whether a re-planned route (``new_eta_s``) saves more than ``min_gain`` (a fraction) of the
+    remaining route's ETA on the same snapshot. An ETA re-plan that saves less is not pushed: it
+    would send the vehicle onto another road for nothing, and every vehicle that moves changes the
+    traffic the others were planned on."""
+    if isinstance(min_gain, bool) or not isinstance(min_gain, (int, float)) or not 0 <= min_gain < 1:
+        raise ValueError(f"min_gain must be a fraction in [0, 1), got {min_gain!r}")
+    return new_eta_s < current_eta_s * (1.0 - min_gain)
 
 
 def road_attributes(network: RoadNetwork, snapshot: Snapshot, edge: int | str) -> dict[str, str]:

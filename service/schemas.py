@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StringConstraints, model_validator
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
 """Driver and vehicle ids: 1-64 letters, digits, '.', '_' or '-', starting with a letter or digit."""
@@ -75,8 +75,8 @@ class RouteCreate(_Request):
     """Selects the model by the driver's stored preference; unknown drivers get the generic model."""
     vehicle_id: VehicleId | None = None
     """Registers the route as this vehicle's trip, for telemetry and re-plans."""
-    k: int | None = Field(default=None, ge=1, le=8)
-    """Candidate paths to score (the node's default when absent)."""
+    k: StrictInt | None = Field(default=None, ge=1, le=8)
+    """Candidate paths to score (the node's default when absent); a JSON integer, not true or "3"."""
 
 
 class RouteGeometry(_Response):

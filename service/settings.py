@@ -123,8 +123,17 @@ class Settings(BaseSettings):
     """Least cosine similarity between a driver and a preference bundle for that bundle to be chosen."""
     replan_eta_margin: float = Field(default=DEFAULT_REPLAN_ETA_MARGIN, gt=0, le=10)
     """Re-plan when the ETA along the remaining route exceeds its ideal time by this fraction."""
+    replan_min_gain: float = Field(default=0.1, ge=0, lt=1)
+    """An ETA re-plan is pushed only when its route saves more than this fraction of the remaining
+    route's ETA (re-plans for a deviation or a change of behaviour always are)."""
     replan_cooldown_s: float = Field(default=15.0, ge=0, le=3600)
     """Least wall time between two ETA-triggered re-plans of one vehicle (stops re-plan storms in a jam)."""
+    max_in_flight: int = Field(default=32, ge=1, le=100_000)
+    """HTTP requests one worker serves at once; more get 503 with Retry-After (event streams and
+    probes are not counted). Routes take a few milliseconds of CPU, so a deeper queue only makes
+    every answer later."""
+    max_snap_distance_m: float = Field(default=500.0, gt=0, le=100_000)
+    """A route's point further than this from every junction is refused (422): not on this network."""
     route_choice: RouteChoice = "model"
     """How a route is chosen among the K candidates: ``model`` (the active models' Q-values), or,
     as baselines for side-by-side evaluation, ``greedy`` (the best immediate reward under the

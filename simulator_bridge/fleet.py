@@ -203,7 +203,10 @@ class Fleet:
         if driver_id is not None:
             body["driver_id"] = driver_id
         headers = self.headers if api_key is None else {"X-API-Key": api_key}
-        response = self.http.post("/v1/routes", json=body, headers=headers)
+        try:
+            response = self.http.post("/v1/routes", json=body, headers=headers)
+        except httpx.TransportError as exc:
+            raise FleetError(f"POST /v1/routes for {vehicle_id} failed: {type(exc).__name__}: {exc}; is the service running at {self.base_url}?") from exc
         if response.status_code != 200:
             raise FleetError(f"POST /v1/routes for {vehicle_id} answered {response.status_code}: {response.text[:300]}")
         answer = response.json()
@@ -220,9 +223,12 @@ class Fleet:
             initial=answer,
         )
         # Stream first, so that no plan pushed after the insertion can be missed.
-        vehicle.connection = self._streams.enter_context(
-            connect(f"{self.ws_url}/v1/vehicles/{vehicle_id}/stream", additional_headers=headers, open_timeout=self.timeout_s)
-        )
+        try:
+            vehicle.connection = self._streams.enter_context(
+                connect(f"{self.ws_url}/v1/vehicles/{vehicle_id}/stream", additional_headers=headers, open_timeout=self.timeout_s)
+            )
+        except (OSError, WebSocketException) as exc:
+            raise FleetError(f"vehicle {vehicle_id}: its stream did not open ({type(exc).__name__}: {exc})") from exc
         self.simulation.add_vehicle(vehicle_id, vehicle.route, type_id=type_id)
         self.vehicles[vehicle_id] = vehicle
         return vehicle

@@ -9,10 +9,11 @@ registered when the store is down; the route is still returned).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from typing import TYPE_CHECKING, Any
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 
 from models.errors import EdgerouteError
 from models.network import RoadNetwork
@@ -48,8 +49,9 @@ router = APIRouter(prefix="/v1", tags=["routes"])
 # ---- helpers shared with the vehicles router ---------------------------------------------------
 
 
-def resolve_location(network: RoadNetwork, location: str | LonLat | XY) -> tuple[int, dict[str, Any]]:
-    """Junction index of a location and where it snapped (``SnappedPublic`` fields)."""
+def resolve_location(network: RoadNetwork, location: str | LonLat | XY, max_snap_m: float = math.inf) -> tuple[int, dict[str, Any]]:
+    """Junction index of a location and where it snapped (``SnappedPublic`` fields); 422 when a
+    point is more than ``max_snap_m`` from every junction (it is not on this node's network)."""
     if isinstance(location, str):
         index = network.junction(location)
         requested: str | dict[str, float] = location
@@ -62,6 +64,13 @@ def resolve_location(network: RoadNetwork, location: str | LonLat | XY) -> tuple
     else:
         index, distance = network.snap_xy(location.x, location.y)
         requested = {"x": location.x, "y": location.y}
+    if distance > max_snap_m:
+        raise ProblemError(
+            422,
+            f"the point {requested} is {distance:,.0f} m from the nearest junction, more than {max_snap_m:g} m:"
+            " it is not on this node's network (GET /v1/network gives its bounds)",
+            slug="off-network",
+        )
     x, y = (float(v) for v in network.junction_xy[index])
     lon = lat = None
     if network.is_georeferenced:
@@ -163,6 +172,7 @@ def plan_message(vehicle_id: str, plan_id: int, reason: str, route: dict[str, An
 @router.post("/routes", response_model=RoutePublic, summary="Plan a route")
 async def create_route(
     body: RouteCreate,
+    request: Request,
     principal: VehicleAuth,
     settings: SettingsDep,
     network: NetworkDep,
@@ -181,21 +191,26 @@ async def create_route(
     key that names it first (``service.ownership``); another key naming it gets 403.
     """
     started = time.perf_counter()
+    if await request.is_disconnected():
+        # Its client gave up while it waited (an overloaded node): planning it would only take the
+        # CPU from requests whose clients still wait. Nobody reads this answer.
+        raise ProblemError(499, "the client closed the connection before its route was planned", slug="client-gone")
     driver_id = check_driver(principal, body.driver_id)
-    source, source_info = resolve_location(network, body.source)
-    destination, destination_info = resolve_location(network, body.destination)
+    source, source_info = resolve_location(network, body.source, settings.max_snap_distance_m)
+    destination, destination_info = resolve_location(network, body.destination, settings.max_snap_distance_m)
     degraded: list[str] = []
     timeout = 2 * settings.redis_timeout_s
-    register = body.vehicle_id is not None
+    # The trip is registered only when the vehicle id is this key's; None: no vehicle, or its owner
+    # could not be checked (the route is still answered, and nothing is stored or pushed).
+    trip_of: str | None = None
     if body.vehicle_id is not None:
         try:
-            owner = await use_vehicle(principal, trips, body.vehicle_id, settings, register=True)
+            owner = await use_vehicle(principal, trips, body.vehicle_id, settings, register=True, driver_id=driver_id, runtime=vehicles)
         except (EdgerouteError, OSError) as exc:
-            # The owner cannot be checked: plan, but neither register the trip nor push to it.
             degraded.append(f"trip not registered: the trip store did not answer ({type(exc).__name__})")
-            register = False
         else:
-            driver_id = driver_of_registered(owner, body.vehicle_id, driver_id, principal)
+            driver_id = driver_of_registered(owner, body.vehicle_id, driver_id)
+            trip_of = body.vehicle_id
     profile = await load_profile(profiles, driver_id, degraded, timeout)
     preference = effective_preference(profile)
     view = live.view()
@@ -207,12 +222,10 @@ async def create_route(
         driver=preference, k=body.k, threshold=settings.similarity_threshold, stale=view.stale,
     )  # fmt: skip
     answer = route_public(plan, source_info, destination_info, view, degraded)
-    if body.vehicle_id is not None and not register:
-        answer["trip"] = {"vehicle_id": body.vehicle_id, "plan_id": 0, "registered": False}
+    if trip_of is not None:
+        answer["trip"] = await register_trip(trips, vehicles, network, timeout, trip_of, driver_id, destination, plan, "initial", view, answer)
     elif body.vehicle_id is not None:
-        answer["trip"] = await register_trip(
-            trips, vehicles, network, timeout, body.vehicle_id, driver_id, destination, plan, "initial", view, answer
-        )
+        answer["trip"] = {"vehicle_id": body.vehicle_id, "plan_id": 0, "registered": False}
     metrics.model_selections.inc(f"{plan.model['id']}@{plan.model['version']}")
     metrics.route_latency.observe(time.perf_counter() - started)
     return answer

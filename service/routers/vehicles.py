@@ -33,7 +33,7 @@ from functools import cached_property
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Path as PathParam, Request, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Path as PathParam, Request, Response, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 
@@ -42,9 +42,9 @@ from models.errors import EdgerouteError, RouteQueryError, TrajectoryError
 from models.network import RoadNetwork
 from service import replan
 from service.cancellation import raise_if_cancelling
-from service.deps import PushDep, Resources, SettingsDep, TripsDep, VehicleAuth, VehiclesDep, authenticate, resources_of
+from service.deps import OperatorAuth, PushDep, Resources, SettingsDep, TripsDep, VehicleAuth, VehiclesDep, authenticate, resources_of
 from service.errors import ProblemError, problem_body, status_of
-from service.ownership import use_vehicle
+from service.ownership import hold_vehicle, no_trip, use_vehicle
 from service.routers.routes import effective_preference, junction_location, make_trip, plan_message, route_public
 from service.schemas import ID_PATTERN, XY, LonLat, TelemetryCreate, TelemetryPublic
 from service.stores.base import SubscriptionDroppedError, TripStore, bounded
@@ -107,7 +107,7 @@ async def read_trip(trips: TripStore, vehicle_id: str, timeout_s: float) -> dict
     """The vehicle's stored trip; 404 problem when it has none."""
     trip = await bounded(trips.get(vehicle_id), timeout_s)
     if trip is None:
-        raise ProblemError(404, f"vehicle {vehicle_id!r} has no trip; POST /v1/routes with its vehicle_id first", slug="no-trip")
+        raise no_trip(vehicle_id)
     return trip
 
 
@@ -116,6 +116,8 @@ class _VehicleState:
     """What this worker remembers about a vehicle between telemetry samples of one plan."""
 
     plan_id: int
+    driver_id: str | None = None
+    """The trip's driver: a new plan for another driver (the id changed hands) starts afresh."""
     estimator: BehaviourEstimator = field(default_factory=BehaviourEstimator)
     profile: dict[str, Any] | None = None
     profile_loaded: bool = False
@@ -202,8 +204,8 @@ class VehicleRuntime:
             self._states.move_to_end(vehicle_id)
         if state is None or state.plan_id != int(trip.get("plan_id", 0)):
             previous = state
-            state = _VehicleState(plan_id=int(trip.get("plan_id", 0)))
-            if previous is not None:
+            state = _VehicleState(plan_id=int(trip.get("plan_id", 0)), driver_id=trip.get("driver_id"))
+            if previous is not None and previous.driver_id == state.driver_id:
                 # A re-plan continues the same drive: keep the behaviour window and the profile.
                 state.estimator, state.profile, state.profile_loaded = previous.estimator, previous.profile, previous.profile_loaded
                 state.diverging, state.last_eta_replan = previous.diverging, previous.last_eta_replan
@@ -318,7 +320,8 @@ class VehicleRuntime:
             if reason is None and not result["arrived"] and self._eta_due(trip, state, edges[position:], view):
                 reason = replan.ReplanReason.ETA
         if reason is not None:
-            message = await self._replan(vehicle_id, trip, state, edge, reason, view)
+            keep = edges[state.position :] if reason is replan.ReplanReason.ETA else None
+            message = await self._replan(vehicle_id, trip, state, edge, reason, view, unless_slower_than=keep)
             if message is not None:
                 result.update(replanned=True, reason=reason.value, plan=message)
         return result
@@ -331,8 +334,18 @@ class VehicleRuntime:
         return replan.eta_degraded(remaining, view.snapshot, self._resources().network, settings.replan_eta_margin, planned_eta=planned)
 
     async def _replan(
-        self, vehicle_id: str, trip: dict[str, Any], state: _VehicleState, edge: int, reason: replan.ReplanReason, view: Any
+        self,
+        vehicle_id: str,
+        trip: dict[str, Any],
+        state: _VehicleState,
+        edge: int,
+        reason: replan.ReplanReason,
+        view: Any,
+        *,
+        unless_slower_than: list[str] | None = None,
     ) -> dict[str, Any] | None:
+        """Plan from ``edge`` and push it; with ``unless_slower_than`` (the remaining route), only
+        when the new route is faster by ``replan_min_gain`` (``replan.faster_enough``)."""
         resources = self._resources()
         network = resources.network
         destination = network.junction(trip["destination"])
@@ -345,6 +358,11 @@ class VehicleRuntime:
         except EdgerouteError as exc:
             log.warning("re-plan (%s) of vehicle %s failed: %s", reason.value, vehicle_id, exc)
             return None
+        if unless_slower_than is not None:
+            current_eta, _ = replan.remaining_eta(unless_slower_than, view.snapshot, network)
+            if not replan.faster_enough(plan.eta, current_eta, resources.settings.replan_min_gain):
+                state.last_eta_replan = time.time()  # checked: wait the cooldown before looking again
+                return None
         trips = resources.stores.trips
         timeout = 2 * resources.settings.redis_timeout_s
         plan_id = await bounded(trips.next_plan_id(vehicle_id), timeout)
@@ -387,7 +405,9 @@ class VehicleRuntime:
                     remaining = edges[position:]
                     if len(remaining) < 2 or not self._eta_due(trip, state, remaining, view):
                         continue
-                    if await self._replan(vehicle_id, trip, state, resources.network.edge_index[current], replan.ReplanReason.ETA, view):
+                    if await self._replan(
+                        vehicle_id, trip, state, resources.network.edge_index[current], replan.ReplanReason.ETA, view, unless_slower_than=remaining
+                    ):
                         pushed += 1
                 except (EdgerouteError, OSError) as exc:
                     log.warning("ETA check of vehicle %s skipped: %s", vehicle_id, exc)
@@ -433,6 +453,18 @@ async def get_trip(vehicle_id: VehicleIdPath, principal: VehicleAuth, trips: Tri
     return await read_trip(trips, vehicle_id, 2 * settings.redis_timeout_s)
 
 
+@router.delete(
+    "/vehicles/{vehicle_id}", status_code=204, summary="Release a vehicle id: forget its owner and trip (operators)",
+    responses={404: {"description": "the id is not registered"}},
+)
+async def release_vehicle(vehicle_id: VehicleIdPath, principal: OperatorAuth, trips: TripsDep, settings: SettingsDep, runtime: VehiclesDep) -> Response:
+    """The id is free again: the next key to use it registers it. Its open streams close at their next check."""
+    if not await bounded(trips.release(vehicle_id), 2 * settings.redis_timeout_s):
+        raise ProblemError(404, f"vehicle {vehicle_id!r} is not registered to any key", slug="not-found")
+    runtime.forget(vehicle_id)
+    return Response(status_code=204)
+
+
 def _sse(message: dict[str, Any]) -> str:
     data = json.dumps(message, separators=(",", ":"), allow_nan=False)
     return f"id: {message.get('plan_id', '')}\nevent: {message.get('type', 'message')}\ndata: {data}\n\n"
@@ -457,7 +489,7 @@ async def vehicle_events(
 
     Opening the stream registers an unregistered vehicle id to the key (``service.ownership``).
     """
-    await use_vehicle(principal, trips, vehicle_id, settings, register=True)
+    await use_vehicle(principal, trips, vehicle_id, settings, register=True, runtime=runtime)
     keepalive = settings.sse_keepalive_s
 
     async def stream() -> Any:
@@ -476,6 +508,13 @@ async def vehicle_events(
                 try:
                     message = await asyncio.wait_for(iterator.__anext__(), keepalive)
                 except asyncio.TimeoutError:
+                    # Each keepalive renews the id for this key and checks it is still the owner.
+                    try:
+                        await use_vehicle(principal, trips, vehicle_id, settings, register=False)
+                    except ProblemError:
+                        break
+                    except EdgerouteError:
+                        pass  # the store did not answer: keep the stream, check at the next keepalive
                     yield ": keepalive\n\n"
                     continue
                 except (StopAsyncIteration, SubscriptionDroppedError):
@@ -506,13 +545,13 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
     # The whole bundle, read here rather than through dependencies: a missing bundle or a bad key
     # must close the socket with 1008 before it is accepted, not raise, and the connection then
     # uses the settings, the push hub and the vehicle runtime for as long as it is open.
-    if not _VEHICLE_ID_RE.match(vehicle_id):
+    if not _VEHICLE_ID_RE.fullmatch(vehicle_id):
         await websocket.close(code=1008, reason="bad vehicle id")
         return
     try:
         resources = resources_of(websocket)
         principal = authenticate(websocket, resources.keys)
-        await use_vehicle(principal, resources.stores.trips, vehicle_id, resources.settings, register=True)
+        await use_vehicle(principal, resources.stores.trips, vehicle_id, resources.settings, register=True, runtime=resources.vehicles)
     except ProblemError as exc:
         await websocket.close(code=1008, reason=str(exc.detail)[:120])
         return
@@ -538,7 +577,13 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
     async def telemetry_up() -> None:
         while True:
             raise_if_cancelling()
-            text = await websocket.receive_text()
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            text = message.get("text")
+            if text is None:
+                await send({"type": "error", "problem": problem_body(422, "send each telemetry sample as a text frame of JSON, not a binary frame", slug="validation")})
+                continue
             if len(text.encode()) > settings.max_body_bytes:
                 await send({"type": "error", "problem": problem_body(413, f"message over {settings.max_body_bytes} bytes", slug="too-large")})
                 await websocket.close(code=1009)
@@ -566,9 +611,15 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
                 ack["plan_id"] = result["plan"]["plan_id"]
             await send({"type": "telemetry", **ack})
 
+    async def keep_owning() -> None:
+        try:
+            await hold_vehicle(principal, resources.stores.trips, vehicle_id, settings)
+        except ProblemError as exc:  # the id is no longer this key's: no more plans for it here
+            await websocket.close(code=1008, reason=str(exc.detail)[:120])
+
     subscription = resources.stores.push.subscribe(vehicle_id)
     runtime.stream_opened(vehicle_id)
-    tasks = [asyncio.create_task(push_down(subscription)), asyncio.create_task(telemetry_up())]
+    tasks = [asyncio.create_task(push_down(subscription)), asyncio.create_task(telemetry_up()), asyncio.create_task(keep_owning())]
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for task in done:
@@ -587,5 +638,5 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
         await asyncio.wait(tasks)
         try:
             await websocket.close()
-        except RuntimeError:
-            pass  # already closed by the client or above
+        except (RuntimeError, WebSocketDisconnect):
+            pass  # already closed by the client (Starlette says so with either) or above

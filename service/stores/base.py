@@ -282,17 +282,24 @@ class TripStore(Protocol):
         """A strictly increasing plan id per vehicle (survives across workers)."""
         ...
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
-        """Make ``owner`` the vehicle's owner unless it has one; the owner of record either way.
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
+        """Make ``owner`` the vehicle's owner unless it has one: (the owner of record, whether this
+        call registered it).
 
-        The first claim wins, across workers (one atomic step). Each claim and each ``owner`` read
-        keeps the record for ``ttl_s`` more (rounded up, see ``ttl_seconds``), so an id that nobody
-        uses for that long is free again. ValueError for a bad id or a ttl that is not > 0.
+        The first claim wins, across workers. A claim that registers the id also deletes the trip
+        stored under it (a former owner's), in the same atomic step, so no new owner ever sees it.
+        Each claim, and each ``owner`` read given a ttl, keeps the record for ``ttl_s`` more (rounded
+        up, see ``ttl_seconds``), so an id that nobody uses for that long is free again. ValueError
+        for a bad id or a ttl that is not > 0.
         """
         ...
 
-    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
-        """The vehicle's owner (its lifetime renewed for ``ttl_s``), or None when it has none."""
+    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
+        """The vehicle's owner, or None when it has none; with ``ttl_s``, its lifetime renewed."""
+        ...
+
+    async def release(self, vehicle_id: str) -> bool:
+        """Forget the vehicle's owner and trip (the plan-id counter stays); True when it had an owner."""
         ...
 
 

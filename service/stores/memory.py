@@ -97,22 +97,34 @@ class MemoryTripStore:
         self._plan_ids[vehicle_id] = plan_id
         return plan_id
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
         vehicle_owner_key(vehicle_id)  # refuses exactly the ids the Redis store cannot name
         lifetime = ttl_seconds(ttl_s)
-        # No await between the read and the write: the first claim wins, as with SET NX.
-        text = self._owners.get(vehicle_id) or owner.to_json()
+        # No await from the read to the writes: the first claim wins, as with the Redis script.
+        text = self._owners.get(vehicle_id)
+        fresh = text is None
+        if fresh:
+            text = owner.to_json()
+            self._trips.pop(vehicle_id, None)
+            self._trip_plan_ids.pop(vehicle_id, None)
         self._owners.put(vehicle_id, text, lifetime)
-        return VehicleOwner.from_json(text)
+        return VehicleOwner.from_json(text), fresh
 
-    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
+    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
         vehicle_owner_key(vehicle_id)
-        lifetime = ttl_seconds(ttl_s)
         text = self._owners.get(vehicle_id)
         if text is None:
             return None
-        self._owners.put(vehicle_id, text, lifetime)
+        if ttl_s is not None:
+            self._owners.put(vehicle_id, text, ttl_seconds(ttl_s))
         return VehicleOwner.from_json(text)
+
+    async def release(self, vehicle_id: str) -> bool:
+        vehicle_owner_key(vehicle_id)
+        had = self._owners.pop(vehicle_id)
+        self._trips.pop(vehicle_id, None)
+        self._trip_plan_ids.pop(vehicle_id, None)
+        return had
 
 
 class ExpiringTexts:
@@ -141,6 +153,12 @@ class ExpiringTexts:
         if entry is None or entry[1] <= self._clock():
             return None
         return entry[0]
+
+    def pop(self, key: str) -> bool:
+        """Remove the text; True when it was there and alive (its heap entry is skipped later)."""
+        alive = self.get(key) is not None
+        self._texts.pop(key, None)
+        return alive
 
     def __len__(self) -> int:
         return len(self._texts)

@@ -187,6 +187,19 @@ return 1
 """
 
 
+# KEYS: the vehicle's owner key, the trips hash. ARGV: owner JSON, ttl (s), vehicle id.
+# Returns {1 when this call registered the owner (and deleted the vehicle's trip) else 0, owner JSON}.
+# GETEX needs Redis 6.2 or newer.
+_CLAIM_LUA = """
+local fresh = 0
+if redis.call('SET', KEYS[1], ARGV[1], 'NX', 'EX', ARGV[2]) then
+  fresh = 1
+  redis.call('HDEL', KEYS[2], ARGV[3])
+end
+return {fresh, redis.call('GETEX', KEYS[1], 'EX', ARGV[2])}
+"""
+
+
 class RedisTripStore:
     """Trips in one hash (vehicle id -> JSON) and plan ids in another (HINCRBY, shared by all workers)."""
 
@@ -195,6 +208,7 @@ class RedisTripStore:
         self._key = trips_key(backend.namespace)
         self._plan_ids_key = plan_ids_key(backend.namespace)
         self._put_script = backend.client.register_script(_PUT_TRIP_LUA)
+        self._claim_script = backend.client.register_script(_CLAIM_LUA)
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None:
         text = await self._backend.call(self._backend.client.hget(self._key, check_id(vehicle_id, "vehicle id")))
@@ -218,21 +232,27 @@ class RedisTripStore:
             self._backend.client.hincrby(self._plan_ids_key, check_id(vehicle_id, "vehicle id"), 1)
         ))
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> VehicleOwner:
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
-        lifetime = ttl_seconds(ttl_s)
-        # One transaction: SET NX keeps the first owner, GETEX reads it back and renews it; a
-        # retried transaction claims nothing new.
-        pipe = self._backend.client.pipeline(transaction=True)
-        pipe.set(key, owner.to_json(), nx=True, ex=lifetime)
-        pipe.getex(key, ex=lifetime)
-        _, text = await self._backend.call(pipe.execute())
-        return VehicleOwner.from_json(text)
+        # One script: the owner, the deletion of a former owner's trip and the renewal land together.
+        fresh, text = await self._backend.call(
+            self._claim_script(keys=[key, self._key], args=[owner.to_json(), ttl_seconds(ttl_s), vehicle_id])
+        )
+        return VehicleOwner.from_json(text), fresh == 1
 
-    async def owner(self, vehicle_id: str, ttl_s: float) -> VehicleOwner | None:
+    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
-        text = await self._backend.call(self._backend.client.getex(key, ex=ttl_seconds(ttl_s)))
+        client = self._backend.client
+        text = await self._backend.call(client.get(key) if ttl_s is None else client.getex(key, ex=ttl_seconds(ttl_s)))
         return None if text is None else VehicleOwner.from_json(text)
+
+    async def release(self, vehicle_id: str) -> bool:
+        key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
+        pipe = self._backend.client.pipeline(transaction=True)
+        pipe.delete(key)
+        pipe.hdel(self._key, vehicle_id)
+        removed, _ = await self._backend.call(pipe.execute())
+        return removed > 0
 
 
 class RedisJobStore:

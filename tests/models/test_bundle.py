@@ -320,17 +320,19 @@ def test_rejects_nan_in_the_manifest() -> None:
         # QNetConfig.from_dict's message, which lists the keys the code knows, not a bare __init__ TypeError.
         ({**ARCH.to_dict(), "dropout": 0.1},
          r"architecture does not describe a RouteQNetwork: unknown Q-network config keys \['dropout'\]; known: \[.*'hidden_size'"),
-        ({**ARCH.to_dict(), "hidden_size": 0}, r"architecture does not describe a RouteQNetwork: QNetConfig.hidden_size must be a positive integer"),
+        ({**ARCH.to_dict(), "hidden_size": 0}, r"architecture does not describe a RouteQNetwork: QNetConfig.hidden_size must be an integer from 1 to 1024"),
+        # Refused before anything is built: 20,000 layers took 48 s of CPU on the meta device.
+        ({**ARCH.to_dict(), "num_layers": 20_000}, r"QNetConfig.num_layers must be an integer from 1 to 16, got 20000"),
     ],
 )
 def test_rejects_an_architecture_the_code_cannot_build(architecture: dict[str, Any], message: str) -> None:
     rejects(bundle_bytes(doc=manifest_doc(architecture=architecture)), message)
 
 
-def test_a_huge_claimed_architecture_is_checked_without_allocating_it() -> None:
-    # 10^6 hidden units would need terabytes as real tensors; the shape check runs on the meta device.
+def test_a_huge_claimed_architecture_is_refused_by_its_caps() -> None:
+    # 10^6 hidden units would need terabytes as real tensors, and minutes to build even on the meta device.
     doc = manifest_doc(architecture={**ARCH.to_dict(), "hidden_size": 1_000_000, "head_hidden": 1_000_000})
-    rejects(bundle_bytes(doc=doc), r"tensor node_encoder.weight has shape \(8, 6\); the architecture needs \(1000000, 6\)")
+    rejects(bundle_bytes(doc=doc), r"QNetConfig.hidden_size must be an integer from 1 to 1024, got 1000000")
 
 
 # ---- the weights ----------------------------------------------------------------------------
@@ -456,3 +458,49 @@ def test_weights_whose_header_length_starts_with_0x80_are_not_taken_for_pickle(t
     path = save_bundle(tmp_path / "m.bundle", manifest, model.state_dict())
     loaded = load_bundle(path)
     assert set(loaded.state_dict) == set(model.state_dict())
+
+
+def _with_sizes(archive: bytes, name: str, size: int) -> bytes:
+    """The archive with ``name``'s uncompressed size rewritten to ``size`` in both headers (a bomb's lie)."""
+    data = bytearray(archive)
+    encoded = name.encode()
+    # Central directory entries hold the uncompressed size at offset 24 and the name at 46; local
+    # headers hold it at 22 and the name at 30.
+    pos = 0
+    while (pos := data.find(b"PK\x01\x02", pos)) >= 0:
+        if data[pos + 46 : pos + 46 + len(encoded)] == encoded:
+            data[pos + 24 : pos + 28] = size.to_bytes(4, "little")
+        pos += 4
+    pos = 0
+    while (pos := data.find(b"PK\x03\x04", pos)) >= 0:
+        if data[pos + 30 : pos + 30 + len(encoded)] == encoded:
+            data[pos + 22 : pos + 26] = size.to_bytes(4, "little")
+        pos += 4
+    return bytes(data)
+
+
+def test_a_member_that_understates_its_size_is_cut_off_at_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Deflate bomb: 8 MB of zeros in a few kilobytes, claiming 100 bytes. The reader stops at the
+    # limit (or at the claimed size, where the CRC then fails) instead of inflating it all.
+    monkeypatch.setattr(bundle_module, "MAX_MANIFEST_BYTES", 1 << 20)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr(MANIFEST_NAME, b"0" * (8 << 20))
+        zf.writestr(WEIGHTS_NAME, save_safetensors(make_weights()))
+    rejects(_with_sizes(buf.getvalue(), MANIFEST_NAME, 100), r"manifest.json (decompresses to more than|cannot be extracted)")
+    honest = buf.getvalue()
+    rejects(honest, r"manifest.json is 8388608 bytes; the limit is 1048576")
+
+
+@pytest.mark.parametrize("method", [zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA])
+def test_bzip2_and_lzma_members_are_refused_before_decompression(method: int) -> None:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=method) as zf:
+        zf.writestr(MANIFEST_NAME, json.dumps(manifest_doc()).encode())
+        zf.writestr(WEIGHTS_NAME, save_safetensors(make_weights()))
+    rejects(buf.getvalue(), rf"uses zip compression method {method}, which this node cannot read; write the archive with deflate")
+
+
+def test_a_deeply_nested_manifest_is_a_bundle_error() -> None:
+    nested = b"[" * 100_000 + b"]" * 100_000
+    rejects(zip_bytes({MANIFEST_NAME: nested, WEIGHTS_NAME: save_safetensors(make_weights())}), r"manifest.json nests too deeply")

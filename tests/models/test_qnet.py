@@ -252,8 +252,12 @@ def test_wrong_inputs_say_how_to_fix() -> None:
 def test_config_round_trip_and_validation() -> None:
     cfg = QNetConfig(hidden_size=16, num_layers=2)
     assert QNetConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="num_layers must be a positive integer"):
+    with pytest.raises(ValueError, match="num_layers must be an integer from 1 to 16, got 0"):
         QNetConfig(num_layers=0)
+    with pytest.raises(ValueError, match="num_layers must be an integer from 1 to 16, got 20000"):
+        QNetConfig(num_layers=20_000)
+    with pytest.raises(ValueError, match="hidden_size must be an integer from 1 to 1024"):
+        QNetConfig(hidden_size=1_000_000)
     with pytest.raises(ValueError, match="unknown Q-network config keys"):
         QNetConfig.from_dict({"hidden": 3})
 
@@ -275,7 +279,7 @@ def test_candidate_features_steer_the_q_values_and_can_be_left_out() -> None:
         plain = without(graph, masks)
         incremental = without.score_incremental(graph, masks)
     torch.testing.assert_close(incremental, plain, atol=TOLERANCE, rtol=0)
-    with pytest.raises(ValueError, match="candidate_features must be a non-negative integer"):
+    with pytest.raises(ValueError, match="candidate_features must be an integer from 0 to 64"):
         QNetConfig(candidate_features=-1)
     with pytest.raises(ValueError, match="reads candidate feature column 3 .*set q_adds_immediate_reward=False"):
         QNetConfig(candidate_features=0)

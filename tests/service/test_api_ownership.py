@@ -8,6 +8,7 @@ until it gets a call here, and with it a row of the matrix.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -15,6 +16,8 @@ import httpx
 import pytest
 from fastapi import FastAPI
 from fastapi.routing import APIWebSocketRoute
+from pydantic import BaseModel
+from starlette.websockets import WebSocketDisconnect
 from starlette.routing import WebSocketRoute
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
@@ -101,40 +104,57 @@ def _stream(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) ->
     return "allowed"
 
 
-#: One call per vehicle route; the key is how the app lists it ("WS" for WebSocket routes).
-VEHICLE_CALLS: dict[tuple[str, str], Call] = {
-    ("POST", "/v1/routes"): _route,
-    ("GET", "/v1/vehicles/{vehicle_id}/trip"): _trip,
-    ("POST", "/v1/vehicles/{vehicle_id}/telemetry"): _telemetry,
-    ("GET", "/v1/vehicles/{vehicle_id}/events"): _events,
-    ("WS", "/v1/vehicles/{vehicle_id}/stream"): _stream,
+def _release(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) -> Outcome:
+    return _http_outcome(client.http.delete(f"/v1/vehicles/{vehicle_id}", headers=headers))
+
+
+#: One call per vehicle route, with who may make it: "owner" (the registering key, and operators)
+#: or "operator". The key is how the app lists the route ("WS" for WebSocket routes). The matrix
+#: makes the calls in this order, so the release, which frees the vehicle, comes last.
+VEHICLE_CALLS: dict[tuple[str, str], tuple[Call, str]] = {
+    ("POST", "/v1/routes"): (_route, "owner"),
+    ("GET", "/v1/vehicles/{vehicle_id}/trip"): (_trip, "owner"),
+    ("POST", "/v1/vehicles/{vehicle_id}/telemetry"): (_telemetry, "owner"),
+    ("GET", "/v1/vehicles/{vehicle_id}/events"): (_events, "owner"),
+    ("WS", "/v1/vehicles/{vehicle_id}/stream"): (_stream, "owner"),
+    ("DELETE", "/v1/vehicles/{vehicle_id}"): (_release, "operator"),
 }
 
 
-def _body_properties(spec: dict[str, Any], operation: dict[str, Any]) -> set[str]:
-    content = operation.get("requestBody", {}).get("content", {})
-    names: set[str] = set()
-    for media in content.values():
-        schema = media.get("schema", {})
-        ref = schema.get("$ref")
-        if ref:
-            schema = spec["components"]["schemas"][ref.rsplit("/", 1)[-1]]
-        names |= set(schema.get("properties", {}))
+def _schema_names(spec: dict[str, Any], schema: dict[str, Any], seen: frozenset[str] = frozenset()) -> set[str]:
+    """Every property name in a schema, through $ref, anyOf/allOf/oneOf, nested objects and arrays."""
+    ref = schema.get("$ref")
+    if ref:
+        name = ref.rsplit("/", 1)[-1]
+        return set() if name in seen else _schema_names(spec, spec["components"]["schemas"][name], seen | {name})
+    names = set(schema.get("properties", {}))
+    for part in [*schema.get("properties", {}).values(), *schema.get("anyOf", []), *schema.get("allOf", []), *schema.get("oneOf", [])]:
+        names |= _schema_names(spec, part, seen)
+    if isinstance(schema.get("items"), dict):
+        names |= _schema_names(spec, schema["items"], seen)
     return names
 
 
-def routes_naming(app: FastAPI, name: str) -> set[tuple[str, str]]:
-    """Every (method, path) whose path has ``{name}`` or whose JSON body has a ``name`` field."""
+def _operation_names(spec: dict[str, Any], operation: dict[str, Any]) -> set[str]:
+    """Names an operation takes: its parameters (path, query, header) and its body's properties."""
+    names = {p["name"] for p in operation.get("parameters", [])}
+    for media in operation.get("requestBody", {}).get("content", {}).values():
+        names |= _schema_names(spec, media.get("schema", {}))
+    return names
+
+
+def all_routes(app: FastAPI) -> dict[tuple[str, str], set[str]]:
+    """(method, path) of every route, OpenAPI and WebSocket, with the names it takes."""
     spec = app.openapi()
-    found: set[tuple[str, str]] = set()
-    for path, item in spec["paths"].items():
-        for method, operation in item.items():
-            if f"{{{name}}}" in path or name in _body_properties(spec, operation):
-                found.add((method.upper(), path))
+    found = {(m.upper(), path): _operation_names(spec, op) for path, item in spec["paths"].items() for m, op in item.items()}
     for path in websocket_paths(app.routes):
-        if f"{{{name}}}" in path:
-            found.add(("WS", path))
+        found[("WS", path)] = set(re.findall(r"{(\w+)}", path))
     return found
+
+
+def routes_naming(app: FastAPI, name: str) -> set[tuple[str, str]]:
+    """Every route that takes ``name`` anywhere: a path or query parameter, or a body field."""
+    return {route for route, names in all_routes(app).items() if name in names}
 
 
 def websocket_paths(routes: list[Any], prefix: str = "") -> list[str]:
@@ -174,13 +194,14 @@ def test_only_the_registering_key_and_operators_use_a_vehicle(served: Any) -> No
         registered = clients.http.post("/v1/routes", json={"source": clients.junctions[0], "destination": clients.junctions[-1], "vehicle_id": vehicle}, headers=ROLES[owner])
         assert registered.status_code == 200 and registered.json()["trip"]["registered"], registered.text
         edge = registered.json()["route"]["edges"][0]
-        for (method, path), call in VEHICLE_CALLS.items():
-            for role, headers in ROLES.items():
-                expected = "allowed" if role in (owner, "operator") else "denied"
+        for (method, path), (call, who) in VEHICLE_CALLS.items():
+            if who == "operator":
+                # The owner's trip is the one it registered: the denied calls changed nothing.
+                trip = clients.http.get(f"/v1/vehicles/{vehicle}/trip", headers=ROLES[owner]).json()
+                assert trip["driver_id"] == (None if owner == "unbound" else owner)
+            for role, headers in sorted(ROLES.items(), key=lambda item: item[0] == "operator"):  # operators last
+                expected = "allowed" if role == "operator" or (who == "owner" and role == owner) else "denied"
                 assert call(clients, headers, vehicle, edge) == expected, f"{role} on {owner}'s vehicle: {method} {path}"
-        # The owner's trip is the one it registered: denied calls changed nothing.
-        trip = clients.http.get(f"/v1/vehicles/{vehicle}/trip", headers=ROLES[owner]).json()
-        assert trip["driver_id"] == (None if owner == "unbound" else owner)
 
 
 def test_a_stream_opened_first_registers_the_vehicle(served: Any) -> None:
@@ -254,8 +275,122 @@ def test_only_the_drivers_own_key_and_operators_reach_a_driver(api_factory: Any)
             assert call(api, headers, "alice") == expected, f"{role} on driver alice: {method} {path}"
 
 
-@pytest.mark.parametrize(("name", "calls"), [("vehicle_id", VEHICLE_CALLS), ("driver_id", DRIVER_CALLS)], ids=["vehicles", "drivers"])
-def test_every_route_naming_a_vehicle_or_a_driver_is_in_its_matrix(default_scenario_dir_settings: Any, name: str, calls: dict[Any, Any]) -> None:
-    listed = routes_naming(create_app(default_scenario_dir_settings()), name)
-    assert listed - set(calls) == set(), f"routes naming a {name} without a row in the access matrix"
-    assert set(calls) - listed == set(), "rows of the matrix that name no route of the app"
+#: Routes that name neither a vehicle nor a driver, with where their access is checked. A new route
+#: fails ``test_every_route_is_in_an_access_matrix`` until it is put in one of the three.
+NEITHER: dict[tuple[str, str], str] = {
+    ("GET", "/v1/jobs/{job_id}"): "the job's driver: test_api_drivers.py::test_large_jsonl_upload_answers_with_a_job",
+    ("POST", "/v1/models"): "operators only: test_api_models.py",
+    ("GET", "/v1/models"): "operators only: test_api_models.py",
+    ("GET", "/v1/models/{bundle_id}"): "operators only: test_api_models.py",
+    ("DELETE", "/v1/models/{bundle_id}"): "operators only: test_api_models.py",
+    ("POST", "/v1/models/{bundle_id}/activate"): "operators only: test_api_models.py",
+    ("POST", "/v1/models/{bundle_id}/rollback"): "operators only: test_api_models.py",
+    ("POST", "/v1/models/{bundle_id}/deactivate"): "operators only: test_api_models.py",
+    ("GET", "/v1/network"): "public",
+    ("GET", "/healthz"): "public",
+    ("GET", "/readyz"): "public",
+    ("GET", "/metrics"): "public",
+}
+
+
+def test_every_route_is_in_an_access_matrix(default_scenario_dir_settings: Any) -> None:
+    routes = all_routes(create_app(default_scenario_dir_settings()))
+    vehicle = {r for r, names in routes.items() if "vehicle_id" in names}
+    driver = {r for r, names in routes.items() if "driver_id" in names}
+    assert vehicle - set(VEHICLE_CALLS) == set(), "routes naming a vehicle_id without a row in the vehicle matrix"
+    assert driver - set(DRIVER_CALLS) == set(), "routes naming a driver_id without a row in the driver matrix"
+    assert set(routes) - vehicle - driver - set(NEITHER) == set(), "routes in no access matrix: add them to one"
+    assert (set(VEHICLE_CALLS) | set(DRIVER_CALLS) | set(NEITHER)) - set(routes) == set(), "rows that name no route of the app"
+
+
+class _Inner(BaseModel):
+    vehicle_id: str
+
+
+class _Outer(BaseModel):
+    inner: _Inner | None = None
+
+
+def test_the_matrix_finds_a_vehicle_id_in_a_query_a_nested_body_or_an_optional_body() -> None:
+    app = FastAPI()
+
+    @app.get("/q")
+    async def by_query(vehicle_id: str) -> None: ...
+
+    @app.post("/nested")
+    async def nested(body: _Outer) -> None: ...
+
+    @app.post("/optional")
+    async def optional(body: _Inner | None = None) -> None: ...
+
+    @app.get("/car/{car}")
+    async def other_name(car: str) -> None: ...
+
+    assert routes_naming(app, "vehicle_id") == {("GET", "/q"), ("POST", "/nested"), ("POST", "/optional")}
+    assert all_routes(app)[("GET", "/car/{car}")] == {"car"}  # named otherwise: the classification test catches it
+
+
+def _expire_owner(api: Api, vehicle_id: str) -> None:
+    """What a lapsed ``vehicle_owner_ttl_s`` does to the store: the owner record goes, the trip stays."""
+    from models.keys import vehicle_owner_key
+
+    trips = api.resources.stores.trips
+    if api.resources.stores.backend == "memory":
+        trips._owners.pop(vehicle_id)
+    else:
+        key = vehicle_owner_key(vehicle_id, api.resources.settings.state_namespace)
+
+        async def delete() -> None:
+            await trips._backend.client.delete(key)
+
+        api.client.portal.call(delete)  # type: ignore[union-attr]
+
+
+def test_an_operators_trip_and_a_lapsed_owners_trip_are_no_one_elses(api_factory: Any) -> None:
+    api: Api = api_factory(vehicle_api_keys=KEYS)
+    # Planned by an operator for an id nobody held: reachable by operators only.
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-op", driver_id="alice"), headers=OPERATOR).json()["trip"]["registered"]
+    with pytest.raises(WebSocketDisconnect) as refused:  # closed before it is accepted
+        with api.client.websocket_connect(f"/v1/vehicles/car-op/stream?api_key={UNBOUND_KEY}") as ws:
+            ws.receive_json()
+    assert refused.value.code == 1008
+    assert_problem(api.client.get("/v1/vehicles/car-op/events", headers=ROLES["unbound"]), 403)
+    assert api.client.get("/v1/vehicles/car-op/trip", headers=OPERATOR).json()["driver_id"] == "alice"
+    # Alice's registration lapses while her trip is still stored: the next key gets the id, not the trip.
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a"), headers=ROLES["alice"]).json()["trip"]["registered"]
+    _expire_owner(api, "car-a")
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a"), headers=ROLES["unbound2"]).json()["trip"]["registered"]
+    trip = api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["unbound2"]).json()
+    assert trip["driver_id"] is None and trip["plan_id"] > 1  # its own trip, planned for no driver
+    assert_problem(api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["alice"]), 403)
+    # Lapsed again, then taken by a stream first: the former trip is gone, not handed over.
+    _expire_owner(api, "car-a")
+    with api.client.websocket_connect(f"/v1/vehicles/car-a/stream?api_key={BOB_KEY}") as ws:
+        ws.send_text(json.dumps({"edge": api.network.edge_ids[0], "speed": 1.0}))
+        assert ws.receive_json()["problem"]["status"] == 404
+    assert_problem(api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["bob"]), 404)
+
+
+def test_an_open_stream_closes_once_its_vehicle_id_is_released(api_factory: Any, monkeypatch: Any) -> None:
+    import service.ownership
+
+    monkeypatch.setattr(service.ownership, "HOLD_CHECK_MAX_S", 0.1)
+    api: Api = api_factory(vehicle_api_keys=KEYS)
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-h"), headers=ROLES["alice"]).status_code == 200
+    with api.client.websocket_connect(f"/v1/vehicles/car-h/stream?api_key={ALICE_KEY}") as ws:
+        assert api.client.delete("/v1/vehicles/car-h", headers=OPERATOR).status_code == 204
+        assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-h"), headers=ROLES["bob"]).json()["trip"]["registered"]
+        with pytest.raises(WebSocketDisconnect) as closed:
+            for _ in range(50):  # bob's plans never reach alice's socket: it closes at the next check
+                message = ws.receive_json()
+                assert message.get("type") != "plan", message
+        assert closed.value.code == 1008
+    assert_problem(api.client.delete("/v1/vehicles/nobody", headers=OPERATOR), 404)
+
+
+def test_a_websocket_vehicle_id_with_a_trailing_newline_is_refused(api_factory: Any) -> None:
+    api: Api = api_factory(vehicle_api_keys=KEYS)
+    with pytest.raises(WebSocketDisconnect) as closed:
+        with api.client.websocket_connect(f"/v1/vehicles/car1%0A/stream?api_key={ALICE_KEY}") as ws:
+            ws.receive_json()
+    assert closed.value.code == 1008

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 import numpy as np
@@ -23,6 +24,7 @@ from test_api_common import (  # noqa: F401  (fixtures)
     provides,
     route_body,
     shipped_dir,
+    start_trip,
     store,
 )
 
@@ -130,7 +132,8 @@ def test_route_errors_are_problems(api: Api) -> None:
     junctions = api.junctions()
     assert_problem(api.client.post("/v1/routes", json={"source": "no-such-junction", "destination": junctions[1]}, headers=UNBOUND), 422)
     assert_problem(api.client.post("/v1/routes", json={"source": junctions[1], "destination": junctions[1]}, headers=UNBOUND), 422)
-    for bad in ({"k": 0}, {"k": 9}, {"source": {"lon": 200.0, "lat": 0.0}}, {"source": {"x": 1.0}}, {"extra": True}, {"vehicle_id": "bad id!"}):
+    for bad in ({"k": 0}, {"k": 9}, {"k": True}, {"k": "3"}, {"k": 3.0}, {"source": {"lon": 200.0, "lat": 0.0}}, {"source": {"x": 1.0}},
+                {"extra": True}, {"vehicle_id": "bad id!"}):  # fmt: skip
         problem = assert_problem(api.client.post("/v1/routes", json={**route_body(api), **bad}, headers=UNBOUND), 422)
         assert problem["errors"]
     nan_body = b'{"source": {"x": NaN, "y": 1.0}, "destination": "' + junctions[0].encode() + b'"}'
@@ -139,6 +142,15 @@ def test_route_errors_are_problems(api: Api) -> None:
     for side in ("source", "destination"):
         problem = assert_problem(api.client.post("/v1/routes", json={**route_body(api), side: {"lon": 99.0, "lat": 0.0}}, headers=UNBOUND), 422)
         assert problem["type"] == "/problems/bad-route-query" and "too far from this network" in problem["detail"]
+    # A point the projection can place, but 5,555 km away (lat − 50°) or a kilometre off: not on this network.
+    lon, lat = api.network.xy_to_lonlat(*(float(v) for v in api.network.junction_xy[0]))
+    x0, y0 = (float(v) for v in api.network.junction_xy[0])
+    bounds = api.network.bounds()
+    for far in ({"lon": float(lon), "lat": float(lat) - 50.0}, {"x": bounds[2] + 1000.0, "y": bounds[3] + 1000.0}):
+        problem = assert_problem(api.client.post("/v1/routes", json={**route_body(api), "source": far}, headers=UNBOUND), 422)
+        assert problem["type"] == "/problems/off-network" and "not on this node's network" in problem["detail"]
+    near = api.client.post("/v1/routes", json={**route_body(api), "source": {"x": x0 + 30.0, "y": y0}}, headers=UNBOUND)
+    assert near.status_code == 200 and near.json()["source"]["distance_m"] <= 30.0 + 1e-6
 
 
 def test_no_active_model_is_503_and_not_ready(api_factory: Any, tmp_path: Any) -> None:
@@ -186,11 +198,71 @@ def test_a_hanging_store_still_answers_with_the_generic_model(api: Api) -> None:
 
 def test_a_route_planned_with_an_older_plan_id_does_not_replace_the_newer_trip(api: Api) -> None:
     # Another request (or worker) stored plan 100 while this one held an older id: that one stays.
+    assert start_trip(api, "car-5")["trip"] == {"vehicle_id": "car-5", "plan_id": 1, "registered": True}
     newer = {"vehicle_id": "car-5", "plan_id": 100, "edges": [], "reason": "initial"}
     assert api.client.portal.call(api.resources.stores.trips.put, "car-5", newer) is True  # type: ignore[union-attr]
     answer = api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-5"), headers=UNBOUND)
     assert answer.status_code == 200, answer.text
     body = answer.json()
-    assert body["trip"] == {"vehicle_id": "car-5", "plan_id": 1, "registered": False}
-    assert any("a newer plan than 1" in d for d in body["degraded"])
+    assert body["trip"] == {"vehicle_id": "car-5", "plan_id": 2, "registered": False}
+    assert any("a newer plan than 2" in d for d in body["degraded"])
     assert api.client.get("/v1/vehicles/car-5/trip", headers=UNBOUND).json()["plan_id"] == 100
+
+
+def test_requests_over_the_in_flight_limit_get_a_quick_503_and_probes_still_answer(api_factory: Any) -> None:
+    import threading
+
+    api = api_factory(max_in_flight=1)
+    entered, release = threading.Event(), threading.Event()
+
+    async def slow_profile(driver_id: str) -> Any:
+        entered.set()
+        while not release.is_set():
+            await asyncio.sleep(0.01)
+        return None
+
+    api.app.dependency_overrides[get_profiles] = provides(Patched(api.resources.stores.profiles, get=slow_profile))
+    held: list[Any] = []
+    first = threading.Thread(target=lambda: held.append(api.client.post("/v1/routes", json=route_body(api), headers=ALICE)))
+    first.start()
+    try:
+        assert entered.wait(10)
+        shed = api.client.post("/v1/routes", json=route_body(api), headers=UNBOUND)
+        problem = assert_problem(shed, 503)
+        assert problem["type"] == "/problems/overloaded" and shed.headers["Retry-After"] == "1"
+        assert api.client.get("/healthz").status_code == 200 and api.client.get("/metrics").status_code == 200
+    finally:
+        release.set()
+        first.join(10)
+    assert held and held[0].status_code == 200, held
+    after = api.client.post("/v1/routes", json=route_body(api), headers=UNBOUND)
+    assert after.status_code == 200  # the slot is free again
+    assert 'status="503"' in api.client.get("/metrics").text
+
+
+def test_a_route_whose_client_has_gone_is_not_planned(api: Api) -> None:
+    from service.errors import ProblemError
+    from service.routers.routes import create_route
+    from service.schemas import RouteCreate
+
+    class GoneRequest:
+        async def is_disconnected(self) -> bool:
+            return True
+
+    r = api.resources
+    planned: list[int] = []
+    planner = Patched(r.planner, plan=lambda *a, **k: planned.append(1))
+
+    async def call() -> Any:
+        return await create_route(
+            RouteCreate(**route_body(api)), GoneRequest(), None, r.settings, r.network, planner,  # type: ignore[arg-type]
+            r.stores.profiles, r.stores.trips, r.live, r.watcher, r.metrics, r.vehicles,
+        )  # fmt: skip
+
+    try:
+        api.client.portal.call(call)  # type: ignore[union-attr]
+    except ProblemError as exc:
+        assert exc.status_code == 499 and exc.slug == "client-gone"
+    else:
+        raise AssertionError("a route whose client has gone was answered")
+    assert planned == []

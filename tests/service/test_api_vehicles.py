@@ -447,3 +447,46 @@ def test_calm_telemetry_never_triggers_a_behaviour_replan(api: Api) -> None:
     assert body["behaviour"]["ready"] is True  # the whole window was judged, and judged normal
     trip = api.client.get("/v1/vehicles/car-calm/trip", headers=ALICE).json()
     assert trip["plan_id"] == first["trip"]["plan_id"] and trip["reason"] == "initial"
+
+
+def test_a_binary_frame_is_answered_with_a_problem_and_a_client_close_logs_nothing(default_scenario_dir_settings: Any, caplog: Any) -> None:
+    import logging
+
+    from websockets.sync.client import connect
+
+    app = create_app(default_scenario_dir_settings())
+    with LiveServer(app) as server:
+        resources = app.state.resources
+        resources.live.publish(Snapshot.free_flow(resources.network, seq=1))
+        junctions = list(resources.network.junction_ids)
+        with httpx.Client(base_url=server.url, headers=UNBOUND, timeout=10) as client:
+            first = client.post("/v1/routes", json={"source": junctions[0], "destination": junctions[-1], "vehicle_id": "car-bin"}).json()
+        key = UNBOUND["Authorization"].split()[1]
+        with caplog.at_level(logging.ERROR):
+            with connect(f"{server.url.replace('http', 'ws')}/v1/vehicles/car-bin/stream?api_key={key}", open_timeout=10) as ws:
+                ws.send(b"\x00\x01 not text")
+                problem = json.loads(ws.recv(timeout=10))["problem"]
+                assert problem["status"] == 422 and "text frame" in problem["detail"]
+                ws.send(json.dumps({"edge": first["route"]["edges"][0], "speed": 5.0}))  # the link is still open
+                assert json.loads(ws.recv(timeout=10))["type"] == "telemetry"
+            deadline = time.monotonic() + 5
+            while resources.stores.push.subscriber_count("car-bin") and time.monotonic() < deadline:
+                time.sleep(0.05)
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert not errors, [r.getMessage() for r in errors]
+
+
+def test_an_eta_replan_that_saves_too_little_is_not_pushed(api: Api) -> None:
+    first = start_trip(api, "car-eta-all")
+    every_edge = list(api.network.edge_ids)
+    with api.client.websocket_connect("/v1/vehicles/car-eta-all/stream", headers=UNBOUND) as ws:
+        ws.send_text(json.dumps({"edge": first["route"]["edges"][0], "speed": 8.0, "timestamp": 1.0}))
+        assert ws.receive_json()["type"] == "telemetry"
+        # The whole city jams alike: the route is far slower than planned, and so is every other.
+        feed_jam(api, every_edge)
+        api.wait_for(lambda: "car-eta-all" in api.resources.vehicles.tracked and api.resources.vehicles._states["car-eta-all"].last_eta_replan > 0)
+        ws.send_text(json.dumps({"edge": first["route"]["edges"][0], "speed": 1.0, "timestamp": 2.0}))
+        ack = ws.receive_json()
+        assert ack["type"] == "telemetry" and ack["replanned"] is False  # no plan came before the answer
+    trip = api.client.get("/v1/vehicles/car-eta-all/trip", headers=UNBOUND).json()
+    assert trip["plan_id"] == first["trip"]["plan_id"] and trip["reason"] == "initial"

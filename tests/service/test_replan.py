@@ -248,3 +248,15 @@ def test_road_attributes_read_traffic_from_the_snapshot(network: RoadNetwork) ->
 def test_reasons_are_the_push_messages_strings() -> None:
     assert [r.value for r in ReplanReason] == ["deviation", "behaviour", "eta"]
     assert ReplanReason("eta") is ReplanReason.ETA
+
+
+def test_an_eta_replan_must_save_more_than_the_minimum_gain() -> None:
+    from service.replan import faster_enough
+
+    assert faster_enough(89.0, 100.0, 0.1) is True  # saves 11 s of 100
+    assert faster_enough(90.0, 100.0, 0.1) is False  # exactly 10 %: not more
+    assert faster_enough(100.0, 100.0, 0.0) is False  # the same route saves nothing
+    assert faster_enough(99.9, 100.0, 0.0) is True
+    for bad in (-0.1, 1.0, True, float("nan")):
+        with pytest.raises(ValueError, match="min_gain must be a fraction"):
+            faster_enough(50.0, 100.0, bad)  # type: ignore[arg-type]

@@ -191,14 +191,26 @@ async def test_the_first_claim_of_a_vehicle_wins_across_workers(open_test_stores
     claims = await asyncio.gather(*(
         (worker_a if n % 2 else worker_b).trips.claim("veh-1", ALICE_OWNER if n == 0 else OTHER_OWNER, DAY_S) for n in range(6)
     ))
-    # Whoever came first, every claim answers the same owner, and it is one of the claimants.
-    assert len(set(claims)) == 1 and claims[0] in (ALICE_OWNER, OTHER_OWNER)
-    assert await worker_b.trips.owner("veh-1", DAY_S) == claims[0]
-    # Owners are per vehicle, and a trip's deletion leaves the owner.
-    assert await worker_a.trips.claim("veh-2", OTHER_OWNER, DAY_S) == OTHER_OWNER
-    await worker_a.trips.put("veh-2", {"plan_id": 1, "edges": ["e1"]})
-    await worker_a.trips.delete("veh-2")
-    assert await worker_a.trips.owner("veh-2", DAY_S) == OTHER_OWNER
+    # Whoever came first, every claim answers the same owner, one of the claimants, and one claim registered it.
+    assert len({owner for owner, _ in claims}) == 1 and claims[0][0] in (ALICE_OWNER, OTHER_OWNER)
+    assert sum(fresh for _, fresh in claims) == 1
+    assert await worker_b.trips.owner("veh-1", None) == claims[0][0]
+
+
+async def test_a_claim_that_registers_an_id_deletes_the_former_owners_trip(stores: Stores) -> None:
+    trips = stores.trips
+    await trips.put("veh-2", {"plan_id": 4, "edges": ["e1"], "driver_id": "alice"})  # left by a former owner
+    assert await trips.claim("veh-2", OTHER_OWNER, DAY_S) == (OTHER_OWNER, True)
+    assert await trips.get("veh-2") is None
+    await trips.put("veh-2", {"plan_id": 1, "edges": ["e2"]})  # the new owner's first trip; any plan id
+    assert await trips.claim("veh-2", OTHER_OWNER, DAY_S) == (OTHER_OWNER, False)
+    assert await trips.claim("veh-2", ALICE_OWNER, DAY_S) == (OTHER_OWNER, False)
+    assert (await trips.get("veh-2"))["edges"] == ["e2"]  # a claim that registers nothing deletes nothing
+    assert await trips.next_plan_id("veh-2") >= 1
+    # Released: owner and trip are gone, and the next claim registers the id afresh.
+    assert await trips.release("veh-2") is True and await trips.release("veh-2") is False
+    assert await trips.owner("veh-2", None) is None and await trips.get("veh-2") is None
+    assert await trips.claim("veh-2", ALICE_OWNER, DAY_S) == (ALICE_OWNER, True)
 
 
 async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(stores: Stores) -> None:
@@ -210,14 +222,15 @@ async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(stores: Sto
             now[0] += seconds
     else:
         trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
-    assert await trips.claim("veh-1", ALICE_OWNER, 1) == ALICE_OWNER
-    assert await trips.claim("veh-9", ALICE_OWNER, 2) == ALICE_OWNER
+    assert await trips.claim("veh-1", ALICE_OWNER, 1) == (ALICE_OWNER, True)
+    assert await trips.claim("veh-9", ALICE_OWNER, 2) == (ALICE_OWNER, True)
     await elapse(0.6)
-    assert await trips.owner("veh-9", 2) == ALICE_OWNER  # a read renews the lifetime (2 s from now)
+    assert await trips.owner("veh-9", 2) == ALICE_OWNER  # a read with a ttl renews the lifetime (2 s from now)
+    assert await trips.owner("veh-1", None) == ALICE_OWNER  # a read without one does not
     await elapse(0.8)
-    assert await trips.owner("veh-1", 1) is None
-    assert await trips.claim("veh-1", OTHER_OWNER, DAY_S) == OTHER_OWNER
-    assert await trips.owner("veh-9", 2) == ALICE_OWNER  # 1.4 s after its first claim, renewed at 0.6 s
+    assert await trips.owner("veh-1", None) is None
+    assert await trips.claim("veh-1", OTHER_OWNER, DAY_S) == (OTHER_OWNER, True)
+    assert await trips.owner("veh-9", None) == ALICE_OWNER  # 1.4 s after its first claim, renewed at 0.6 s
     with pytest.raises(ValueError, match="a ttl must be"):
         await trips.claim("veh-3", ALICE_OWNER, 0)
     with pytest.raises(ValueError):

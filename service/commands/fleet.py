@@ -1,0 +1,127 @@
+"""``edgeroute fleet evaluate``: the closed-loop evaluation (simulator_bridge.closed_loop)."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import socket
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from models.errors import EdgerouteError
+
+
+def _levels(text: str) -> dict[str, float]:
+    levels: dict[str, float] = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        name, sep, value = part.partition("=")
+        try:
+            levels[name.strip()] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r}: give a level as NAME=SCALE, e.g. calibrated=1.0,heavy=1.3") from None
+        if not sep or not name.strip():
+            raise argparse.ArgumentTypeError(f"{part!r}: give a level as NAME=SCALE, e.g. calibrated=1.0,heavy=1.3")
+    return levels
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give comma-separated numbers, e.g. 0.3,1.0") from None
+
+
+def _seeds(text: str) -> tuple[int, ...]:
+    """``5000-5009`` or ``1,2,3``."""
+    try:
+        if "-" in text:
+            first, last = (int(p) for p in text.split("-", 1))
+            return tuple(range(first, last + 1))
+        return tuple(int(p) for p in text.split(",") if p.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give seeds as FIRST-LAST or a comma-separated list") from None
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from simulator_bridge.closed_loop import POLICIES
+
+    fleet = sub.add_parser("fleet", help="closed-loop evaluation: SUMO vehicles driving against a served node")
+    commands = fleet.add_subparsers(dest="fleet_command", required=True, metavar="COMMAND")
+    p = commands.add_parser("evaluate", help="every policy at routed shares p and demand levels, side by side on the same trips")
+    p.add_argument("--scenario", required=True, type=Path)
+    p.add_argument("--bundles", required=True, type=Path, help="folder of the bundles the served node activates")
+    p.add_argument("--out", type=Path, default=Path("runs/closed-loop"))
+    p.add_argument("--period", default="evening")
+    p.add_argument("--levels", type=_levels, default={"calibrated": 1.0, "heavy": 1.3}, help="NAME=SCALE,... (default calibrated=1.0,heavy=1.3)")
+    p.add_argument("--shares", type=_floats, default=(0.1, 0.3, 0.6, 1.0), help="routed shares p, each in (0, 1]")
+    p.add_argument("--policies", default=",".join(POLICIES), help=f"comma-separated, from {', '.join(POLICIES)}")
+    p.add_argument("--seeds", type=_seeds, default=(5000,), help="FIRST-LAST or a list (default 5000)")
+    p.add_argument("--window-s", type=float, default=1200.0, help="trips departing this long from the reference time are evaluated")
+    p.add_argument("--drain-s", type=float, default=600.0, help="simulated time after the window for trips to arrive")
+    p.add_argument("--telemetry-period-s", type=float, default=5.0)
+    p.add_argument("--background-rerouting", type=float, default=0.0, help="share of background trips with SUMO's rerouting device")
+    p.add_argument("--service-env", action="append", default=[], metavar="NAME=VALUE", help="a setting of the served node (repeatable)")
+    p.add_argument("--redis", help="Redis URL for the node and the state bus (default: a throwaway redis-server on loopback)")
+    p.set_defaults(handler=_evaluate)
+
+
+@contextmanager
+def throwaway_redis() -> Iterator[str]:
+    """A redis-server with no persistence on a free loopback port, stopped afterwards."""
+    binary = shutil.which("redis-server")
+    if binary is None:
+        raise EdgerouteError("no redis-server on PATH: install Debian's redis-server (`make redis-server`) or pass --redis URL")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    workdir = tempfile.mkdtemp(prefix="edgeroute-redis-")
+    process = subprocess.Popen([binary, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--dir", workdir], stdout=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.05)
+        else:
+            raise EdgerouteError(f"redis-server did not start on port {port} within 10 s")
+        yield f"redis://127.0.0.1:{port}/0"
+    finally:
+        process.terminate()
+        process.wait(10)
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from simulator_bridge.closed_loop import ClosedLoopConfig, evaluate_closed_loop
+    from simulator_bridge.scenario import Scenario
+
+    env: dict[str, str] = {}
+    for item in args.service_env:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("EDGEROUTE_"):
+            raise EdgerouteError(f"--service-env {item!r}: give EDGEROUTE_NAME=VALUE")
+        env[name] = value
+    config = ClosedLoopConfig(
+        period=args.period, levels=args.levels, shares=args.shares, seeds=args.seeds,
+        policies=tuple(p.strip() for p in args.policies.split(",") if p.strip()),
+        window_s=args.window_s, drain_s=args.drain_s, telemetry_period_s=args.telemetry_period_s,
+        background_rerouting_share=args.background_rerouting, service_env=env,
+    )  # fmt: skip
+    if not args.bundles.is_dir() or not any(args.bundles.glob("*.bundle")):
+        raise EdgerouteError(f"--bundles {args.bundles}: no *.bundle files there; give the folder of the scenario's bundles")
+    scenario = Scenario.load(args.scenario)
+    scenario.reference_time(config.period)
+    if args.redis:
+        evaluate_closed_loop(scenario, config, args.out, redis_url=args.redis, bundles_dir=args.bundles)
+    else:
+        with throwaway_redis() as url:
+            evaluate_closed_loop(scenario, config, args.out, redis_url=url, bundles_dir=args.bundles)
+    print((args.out / "report.md").read_text())
+    print(f"wrote {args.out}/report.json, report.md, trips.csv and realized_vs_share.png")
+    return 0
