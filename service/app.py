@@ -14,6 +14,7 @@ included (libsumo allows one simulation per process, so it must stop cleanly).
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import re
 import threading
@@ -30,7 +31,8 @@ from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from service.deps import KeyRing, Resources
 from service.errors import ProblemError, install_error_handlers, problem_response
-from service.live_state import BusFollower, EmbeddedBridge, LiveState
+from service.bridge_process import SupervisedBridge
+from service.live_state import BusFollower, LiveState
 from service.metrics import Metrics
 from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
@@ -286,8 +288,12 @@ async def open_resources(settings: Settings) -> Resources:
             mode="embedded" if settings.embedded else "edge",
         )
         holder["r"] = resources
+        watcher.reseed = functools.partial(_seed_bundles, resources)
         if resources.keys.open_on_loopback:
             log.warning("no API keys configured: anonymous requests from this machine (loopback) act as an operator; set EDGEROUTE_VEHICLE_KEYS / EDGEROUTE_OPERATOR_KEYS to open the node to others")
+        warning = await stores.durability_warning()
+        if warning:
+            log.warning(warning)
         _start_state_feed(resources)
         await _seed_bundles(resources)
         await watcher.refresh()
@@ -316,7 +322,8 @@ def _start_state_feed(resources: Resources) -> None:
         from simulator_bridge.state_bus import MemoryStateBus
 
         bus = MemoryStateBus()
-        bridge = EmbeddedBridge(settings.scenario_dir, settings.period, bus, speed=settings.bridge_speed).start()
+        bridge = SupervisedBridge(settings.scenario_dir, settings.period, bus, speed=settings.bridge_speed).start()
+        resources.bridge = bridge
         resources.background.append(bridge)  # at once, so that a failure from here on still stops it
         resources.background.append(BusFollower(resources.live, bus.subscribe, name="embedded-state").start())
         return

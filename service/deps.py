@@ -24,7 +24,7 @@ import hashlib
 import hmac
 import ipaddress
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Annotated, Literal, Protocol
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol
 
 from fastapi import Depends
 from starlette.requests import HTTPConnection
@@ -66,11 +66,6 @@ class Principal:
 
     def may_access_driver(self, driver_id: str) -> bool:
         return self.is_operator or (self.driver_id is not None and hmac.compare_digest(self.driver_id, driver_id))
-
-
-    def as_owner(self) -> VehicleOwner:
-        """The owner record of a vehicle this principal registers."""
-        return VehicleOwner(key_id=self.key_id, driver_id=self.driver_id)
 
     def owns(self, owner: VehicleOwner) -> bool:
         """True for the key that registered the vehicle; operators may use every vehicle."""
@@ -183,6 +178,8 @@ class Resources:
     vehicles: VehicleRuntime
     """Telemetry, re-plan triggers and push."""
     mode: Literal["embedded", "edge"]
+    bridge: Any = None
+    """The embedded mode's ``SupervisedBridge`` (its ``status`` says why it is not publishing)."""
     background: list[asyncio.Task[None] | Stoppable] = field(default_factory=list)
     """Threads and tasks to stop at shutdown (each has ``stop()`` or is an asyncio task)."""
 

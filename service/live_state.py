@@ -6,10 +6,9 @@
   ``RedisStateBus`` on an edge node) and hands each snapshot to ``LiveState.publish``. When Redis
   stops answering it marks the state unreachable (so routes say ``stale``) and keeps retrying; the
   last snapshot stays in use meanwhile.
-* ``EmbeddedBridge`` runs SUMO (``Simulation`` + ``StatePublisher``) in its own thread in embedded
-  mode. libsumo allows one simulation per process, and every libsumo call happens in that thread.
-  The publisher is paced to ``speed`` simulated seconds per wall second (its ``realtime_factor``,
-  the same pacing ``edgeroute bridge --realtime-factor`` uses).
+* In embedded mode ``service.bridge_process.SupervisedBridge`` runs SUMO in a child process and
+  publishes its snapshots to an in-memory bus, which a ``BusFollower`` reads. The bridge is paced
+  to ``speed`` simulated seconds per wall second (the pacing of ``edgeroute bridge --realtime-factor``).
 
 Each published snapshot passes through a ``TravelTimeSmoother`` before it is held: requests plan
 on travel times averaged over the last signal cycles (``models.travel_time``), as the models were
@@ -219,57 +218,3 @@ class BusFollower:
         if self._thread.is_alive():
             self._thread.join(timeout)
 
-
-class EmbeddedBridge:
-    """SUMO in a daemon thread of this process, publishing to ``bus`` until ``stop``.
-
-    ``failed`` holds the error message when the simulation could not run (the service keeps
-    answering on free-flow roads, marked stale).
-    """
-
-    def __init__(self, scenario_dir: Path, period: str, bus: object, *, speed: float = 1.0, seed: int = 0) -> None:
-        if not speed > 0:
-            raise ValueError(f"speed must be positive, got {speed}")
-        self.scenario_dir = Path(scenario_dir)
-        self.period = period
-        self.bus = bus
-        self.speed = speed
-        self.seed = seed
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="embedded-bridge", daemon=True)
-        self.failed: str | None = None
-        self.published = 0
-
-    def start(self) -> "EmbeddedBridge":
-        self._thread.start()
-        return self
-
-    def _run(self) -> None:
-        # Imported here: libsumo must never load in a process that does not run the bridge.
-        from simulator_bridge.publisher import StatePublisher
-        from simulator_bridge.scenario import Scenario
-        from simulator_bridge.simulation import Simulation
-
-        try:
-            scenario = Scenario.load(self.scenario_dir)
-            simulation = Simulation(scenario, self.period, seed=self.seed)
-            publisher = StatePublisher(simulation, self.bus, publish_every=1.0, realtime_factor=self.speed)  # type: ignore[arg-type]
-            with simulation:
-                log.info("embedded bridge: %s period %s at %gx real time", scenario.root, self.period, self.speed)
-                publisher.run(loop=True, stop=self._stop)
-                self.published = publisher.stats.snapshots
-        except Exception as exc:  # report and stop: the service serves on without live state
-            self.failed = f"{type(exc).__name__}: {exc}"
-            log.exception("embedded bridge stopped: %s; routes use free-flow times, marked stale", exc)
-
-    @property
-    def running(self) -> bool:
-        return self._thread.is_alive()
-
-    def stop(self, timeout: float = 15.0) -> None:
-        """Ask the publisher to stop after its current step and wait for SUMO to close."""
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout)
-            if self._thread.is_alive():
-                log.warning("embedded bridge did not stop within %.0f s", timeout)

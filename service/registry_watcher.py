@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
 from models.bundle import BundleError, LoadedBundle, load_bundle_bytes
@@ -44,8 +44,12 @@ class RegistryWatcher:
         *,
         poll_s: float = 0.25,
         retry_s: float = 5.0,
+        reseed: Callable[[], Awaitable[None]] | None = None,
     ) -> None:
+        """``reseed`` puts the shipped bundles back into a registry that lost its data."""
         self.registry = registry
+        self.reseed = reseed
+        self._recovering = False
         self.network = network
         self.planner = planner
         self._snapshot = snapshot
@@ -114,14 +118,20 @@ class RegistryWatcher:
                 generation = await self.registry.generation()
                 if generation == self.generation:
                     return False
+                if self.generation is not None and generation < self.generation:
+                    await self._store_lost(generation)
+                    generation = await self.registry.generation()
                 active = await self.registry.active()
                 new_set = await self.build(active)
+                if self._recovering and new_set.empty and not self._current.empty:
+                    raise BundleError(f"the registry is empty after losing its data (generation {generation}); the shipped bundles are not back yet")
             except (EdgerouteError, ValueError) as exc:
                 message = f"kept the models serving ({self.describe()}): could not load the registry's active set: {exc}"
                 if message != self.last_error:
                     log.error(message)
                 self.last_error = message
                 return False
+            self._recovering = False
             self._current = new_set
             self.generation = generation
             self.swaps += 1
@@ -130,6 +140,24 @@ class RegistryWatcher:
             self._cache = {k: v for k, v in self._cache.items() if (k[0], k[1], v.manifest.kind) in live}
             log.info("serving models (generation %d): %s", generation, self.describe())
             return True
+
+    async def _store_lost(self, generation: int) -> None:
+        """The generation went back: the store lost its data (a Redis restarted without persistence).
+
+        An older generation is never served in place of the current one: the current set keeps
+        serving, the shipped bundles are put back (``reseed``), and only a set that is not empty
+        replaces it. Bundles uploaded since start-up are gone from the store and must be uploaded
+        again; with persistence (AOF, as docker-compose.yml runs Redis) nothing is lost.
+        """
+        log.warning(
+            "the bundle registry's generation went back from %s to %d: the store lost its data (a Redis restart "
+            "without persistence?); serving %s meanwhile and re-seeding the shipped bundles",
+            self.generation, generation, self.describe(),
+        )  # fmt: skip
+        self._recovering = True
+        self.generation = None
+        if self.reseed is not None:
+            await self.reseed()
 
     def describe(self) -> str:
         refs = [m.ref for m in self._current.models]

@@ -8,14 +8,18 @@ and make "live" state run ahead of the clock.
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from models.errors import EdgerouteError
 from simulator_bridge.simulation import Simulation
 from simulator_bridge.state_bus import StateBus
+
+log = logging.getLogger("edgeroute.bridge")
 
 
 @dataclass
@@ -30,6 +34,10 @@ class PublisherStats:
     publish_wall_s: float = 0.0
     paced_wall_s: float = 0.0
     """Time spent waiting to keep the simulation at ``realtime_factor``; 0 when running flat out."""
+    publish_failures: int = 0
+    """Snapshots the bus did not take (Redis down or frozen); SUMO stepped on regardless."""
+    outages: int = 0
+    """Runs of failed publishes that ended with a publish that went through again."""
     read_times_s: list[float] = field(default_factory=list, repr=False)
     publish_times_s: list[float] = field(default_factory=list, repr=False)
 
@@ -89,6 +97,7 @@ class StatePublisher:
         self.keep_times = keep_times
         self.realtime_factor = float(realtime_factor)
         self.stats = PublisherStats()
+        self._failing = 0  # snapshots lost in a row to a bus that does not answer
         self._last_vehicles = 0
         self._last_seq = 0
 
@@ -137,7 +146,21 @@ class StatePublisher:
         stepped = time.perf_counter()
         snapshot = self.simulation.read_snapshot()
         read = time.perf_counter()
-        self.bus.publish(snapshot)
+        try:
+            self.bus.publish(snapshot)
+        except EdgerouteError as exc:
+            # A bus that is down (Redis restarting or frozen) loses this snapshot, not the bridge:
+            # SUMO keeps stepping, so the state is current again with the first publish after it returns.
+            if self._failing == 0:
+                log.warning("the state bus refused a snapshot (%s); stepping on and publishing again when it answers", exc)
+            self._failing += 1
+            stats.publish_failures += 1
+            stats.simulated_s += self.publish_every
+            return
+        if self._failing:
+            log.warning("the state bus answers again: published seq %d after %d lost snapshot(s)", snapshot.seq, self._failing)
+            stats.outages += 1
+            self._failing = 0
         published = time.perf_counter()
         stats.snapshots += 1
         stats.simulated_s += self.publish_every
@@ -171,6 +194,6 @@ class StatePublisher:
             return f"bridge: {self.simulation.period} t={_clock(self.simulation.sim_time)} nothing published yet"
         return (
             f"bridge: {self.simulation.period} t={_clock(self.simulation.sim_time)} seq={self._last_seq} "
-            f"vehicles={self._last_vehicles} published={s.snapshots} reloads={s.reloads} "
+            f"vehicles={self._last_vehicles} published={s.snapshots} lost={s.publish_failures} reloads={s.reloads} "
             f"step={1e3 * s.step_wall_s / s.snapshots:.2f}ms read={s.mean_read_ms:.2f}ms publish={s.mean_publish_ms:.2f}ms"
         )

@@ -65,6 +65,9 @@ def readiness(resources: Resources) -> tuple[bool, list[str], dict[str, Any]]:
     elif view.stale:
         why = resources.live.unreachable or f"the newest snapshot is {view.age_s:.1f} s old (limit {resources.live.stale_after_s:g} s)"
         reasons.append(f"live state is stale: {why}")
+    bridge_status = resources.bridge.status if resources.bridge is not None else None
+    if bridge_status is not None and (not view.live or view.stale):
+        reasons.append(bridge_status)
     checks = {
         "models": [m.ref for m in models.models],
         "state": {"seq": int(view.snapshot.seq), "age_s": round(view.age_s, 3), "stale": view.stale, "live": view.live},

@@ -42,6 +42,12 @@ class Stores:
     """Which implementation these are (for /readyz and logs)."""
     _close: Callable[[], Awaitable[None]] = field(default=_nothing, repr=False)
     _ping: Callable[[], Awaitable[None]] = field(default=_nothing, repr=False)
+    _durability: Callable[[], Awaitable[str | None]] = field(default=_nothing, repr=False)
+
+    async def durability_warning(self) -> str | None:
+        """Why the stores would lose their data on a backend restart, or None (memory stores: the
+        process is the store; a Redis that writes an AOF or snapshots, or will not say)."""
+        return await self._durability()
 
     async def ping(self) -> None:
         """Return when the backend answers; StoreUnavailableError when it does not (in bounded time)."""
@@ -110,7 +116,20 @@ async def open_stores(
     async def ping() -> None:
         await backend.call(client.ping())
 
+    async def durability() -> str | None:
+        try:
+            config = {**await client.config_get("appendonly"), **await client.config_get("save")}
+        except Exception:  # CONFIG is often disabled on managed Redis: no answer is no warning
+            return None
+        if str(config.get("appendonly", "")).lower() == "no" and not str(config.get("save", "x")).strip():
+            return (
+                f"{backend.where} keeps its data in memory only (appendonly no, no save points): a restart loses every "
+                "uploaded bundle, profile and trip (the shipped bundles are re-seeded); run it with --appendonly yes, "
+                "as docker-compose.yml does"
+            )
+        return None
+
     return Stores(
         profiles=RedisProfileStore(backend), registry=RedisBundleRegistry(backend), trips=RedisTripStore(backend),
-        push=redis_push, jobs=RedisJobStore(backend), backend="redis", _close=close, _ping=ping,
+        push=redis_push, jobs=RedisJobStore(backend), backend="redis", _close=close, _ping=ping, _durability=durability,
     )

@@ -7,6 +7,8 @@ import pickle
 import zipfile
 from typing import Any
 
+import pytest
+
 from service.deps import get_watcher
 from test_api_common import (  # noqa: F401  (fixtures)
     OPERATOR,
@@ -149,3 +151,30 @@ def test_models_need_an_operator_key(api: Api, bundles: Any) -> None:
     assert_problem(api.client.get("/v1/models", headers=UNBOUND), 403)
     assert_problem(api.client.post("/v1/models", content=bundles.generic_v2, headers=UNBOUND), 403)
     assert_problem(api.client.post("/v1/models/generic/activate", headers={"Authorization": "Bearer wrong-key-000000000000"}), 401)
+
+
+# Redis only: the memory registry lives and dies with its process, so it cannot lose its data under a running worker.
+@pytest.mark.parametrize("store", ["redis"], indirect=True)
+def test_a_registry_that_loses_its_data_never_empties_the_serving_models_and_is_reseeded(api_factory: Any, bundles: Any) -> None:
+    api: Api = api_factory()
+    watcher = api.resources.watcher
+    uploaded = api.client.post("/v1/models?activate=true", content=bundles.preference_a, headers={**OPERATOR, "Content-Type": "application/zip"})
+    assert uploaded.status_code == 201, uploaded.text
+    api.client.portal.call(watcher.refresh)  # type: ignore[union-attr]
+    assert {m.manifest.id for m in watcher.current.models} == {"generic", "dpm-a"}
+    before = watcher.generation
+    assert before is not None and before >= 2
+
+    async def wipe() -> None:
+        # What a Redis restart without persistence leaves: no key of this node at all.
+        client = api.resources.stores.registry._backend.client
+        async for key in client.scan_iter(match=f"edgeroute:{api.resources.settings.state_namespace}:*"):
+            await client.delete(key)
+
+    api.client.portal.call(wipe)  # type: ignore[union-attr]
+    api.client.portal.call(watcher.refresh)  # type: ignore[union-attr]
+    # The shipped generic bundle is back and active; the set is never the empty one.
+    assert [m.manifest.id for m in watcher.current.models] == ["generic"]
+    assert api.client.get("/v1/models", headers=OPERATOR).json()[0]["id"] == "generic"
+    assert api.client.post("/v1/routes", json=route_body(api), headers=OPERATOR).status_code == 200
+    assert watcher.generation is not None and watcher.generation < before  # the store's new count is followed

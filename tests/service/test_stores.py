@@ -804,3 +804,21 @@ async def test_a_cancelled_watch_does_not_wait_for_a_pubsub_close_that_blocks(
         finally:
             released.set()  # the close left behind finishes now, before the stores close
             await asyncio.sleep(0.05)
+
+
+@pytest.mark.redis
+async def test_a_redis_without_persistence_is_named_at_start_up(redis_url: str, persistent_redis: PersistentRedis) -> None:
+    # The session's redis-server runs with --save "" and no AOF; the persistent one writes an AOF.
+    volatile = await open_stores(redis_url, namespace=fresh_namespace(), timeout_s=TIMEOUT_S)
+    try:
+        warning = await volatile.durability_warning()
+        assert warning is not None and "a restart loses every uploaded bundle" in warning and "--appendonly yes" in warning
+    finally:
+        await volatile.close()
+    durable = await open_stores(persistent_redis.url, namespace=fresh_namespace(), timeout_s=TIMEOUT_S)
+    try:
+        assert await durable.durability_warning() is None
+    finally:
+        await durable.close()
+    memory = await open_stores(None, namespace=fresh_namespace(), timeout_s=TIMEOUT_S)
+    assert await memory.durability_warning() is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -62,3 +63,31 @@ def test_cli_refuses_a_negative_factor(default_scenario_dir: Path, capsys: pytes
         main(["bridge", "--scenario", str(default_scenario_dir), "--period", "morning", "--realtime-factor", "-1"])
     assert exited.value.code == 2
     assert "must be 0 (as fast as possible) or a positive number" in capsys.readouterr().err
+
+
+class FlakyBus(MemoryStateBus):
+    """A bus that is down (RedisUnavailableError, as the Redis bus raises) for the snapshots whose
+    sequence number is in ``down``."""
+
+    def __init__(self, down: range) -> None:
+        super().__init__()
+        self.down = down
+
+    def publish(self, snapshot: Any) -> None:
+        from models.errors import RedisUnavailableError
+
+        if snapshot.seq in self.down:
+            raise RedisUnavailableError(f"redis://127.0.0.1:1/0: connection refused (seq {snapshot.seq})")
+        super().publish(snapshot)
+
+
+def test_a_bus_outage_loses_its_snapshots_but_not_the_bridge(scenario: Scenario) -> None:
+    bus = FlakyBus(down=range(5, 15))
+    with Simulation(scenario, "morning") as sim:
+        publisher = StatePublisher(sim, bus, realtime_factor=0.0)
+        stats = publisher.run(duration=30)
+        assert sim.sim_time == sim.begin_time + 30  # SUMO stepped through the outage
+        assert "lost=10" in publisher.status_line()
+    assert (stats.snapshots, stats.publish_failures, stats.outages) == (20, 10, 1)
+    latest = bus.latest()
+    assert latest is not None and latest.seq == 30 and latest.sim_time == sim.begin_time + 30
