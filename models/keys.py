@@ -64,18 +64,18 @@ def job_key(job_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
     return f"{_service_prefix(namespace)}:job:{_key_part(job_id, 'job id')}"
 
 
-def trips_key(namespace: str = DEFAULT_NAMESPACE) -> str:
-    """Hash: vehicle id -> that vehicle's current trip as a JSON string."""
-    return f"{_service_prefix(namespace)}:trips"
+def trip_key(vehicle_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """String key holding a vehicle's current trip as JSON, with an expiry (idle trips go)."""
+    return f"{_service_prefix(namespace)}:trip:{_key_part(vehicle_id, 'vehicle id')}"
 
 
-def plan_ids_key(namespace: str = DEFAULT_NAMESPACE) -> str:
-    """Hash: vehicle id -> last plan id handed out (HINCRBY).
+def plan_id_key(vehicle_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """String key holding the last plan id handed out to a vehicle (INCR), with an expiry.
 
-    Kept apart from the trip so that ending a trip never resets the counter: plan ids of one
-    vehicle grow for as long as the server keeps its data.
+    Kept apart from the trip so that ending a trip does not reset the counter: a vehicle's plan ids
+    grow for as long as it keeps planning within the expiry.
     """
-    return f"{_service_prefix(namespace)}:plan_ids"
+    return f"{_service_prefix(namespace)}:plan_id:{_key_part(vehicle_id, 'vehicle id')}"
 
 
 def vehicle_owner_key(vehicle_id: str, namespace: str = DEFAULT_NAMESPACE) -> str:

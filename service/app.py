@@ -263,7 +263,8 @@ async def open_resources(settings: Settings) -> Resources:
     net_file = await asyncio.to_thread(_scenario_net_file, settings)
     network = await asyncio.to_thread(_network, str(net_file), net_file.stat().st_mtime_ns)
     stores = await open_stores(
-        settings.redis_url, namespace=settings.state_namespace, timeout_s=settings.redis_timeout_s, push_queue_size=settings.push_queue_size
+        settings.redis_url, namespace=settings.state_namespace, timeout_s=settings.redis_timeout_s, push_queue_size=settings.push_queue_size,
+        trip_ttl_s=settings.trip_ttl_s,
     )
     resources: Resources | None = None
     try:

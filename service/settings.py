@@ -108,6 +108,11 @@ class Settings(BaseSettings):
     vehicle_owner_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
     """How long a vehicle id stays registered to the key that first used it, after its last use
     (a route, telemetry, a stream opened): an id nobody uses for this long can be claimed again."""
+    trip_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
+    """How long a vehicle's trip and plan-id counter are kept after its last plan: vehicles that stop
+    reporting do not leave their trips in the store for good."""
+    arrived_trip_ttl_s: float = Field(default=900.0, ge=1, le=30 * 86_400)
+    """How long a trip is kept once its vehicle reported its last edge (it may reconnect and read it)."""
     job_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
     """How long a background job's record (status, and its report and profile once done) is kept
     after its last change: a day is long enough for a client to come back and poll a finished job,

@@ -474,6 +474,8 @@ def evaluate(
         "seeds": seeds,
         "requests_per_episode": env_config.requests_per_episode,
         "bundles": [b.manifest.ref for b in bundles],
+        # Bundles trained on another network (evaluated for transfer, ``--allow-other-network``).
+        "transferred": {b.manifest.ref: b.manifest.network_fingerprint for b in bundles if b.manifest.network_fingerprint != scenario.network.fingerprint},
         "generic_policy": generic,
         "periods": {},
     }
@@ -640,6 +642,9 @@ def _paired_note(stats: dict[str, object]) -> str:
 
 def render_markdown(report: dict[str, object]) -> str:
     lines = [f"# Evaluation on `{report['scenario']}`", "", f"{report['seeds']} seeds x {report['requests_per_episode']} requests per policy and period; bundles: {', '.join(report['bundles'])}.", ""]  # type: ignore[arg-type]
+    transferred = report.get("transferred") or {}
+    if transferred:
+        lines += ["**Transfer:** " + ", ".join(f"{ref} was trained on network {fp[:12]}…" for ref, fp in transferred.items()) + f" (this one: {str(report['fingerprint'])[:12]}…).", ""]  # type: ignore[union-attr]
     lines += [
         "Ti is the request's ideal time (the least free-flow time between its junctions, the reward's Ti); Ti(route) is the",
         "chosen route's own free-flow time, so |Ta − Ti(route)| is the delay it meets. Ta is the estimate planned on;",

@@ -22,6 +22,7 @@ import contextlib
 import dataclasses
 import difflib
 import json
+import logging
 import math
 import os
 import shutil
@@ -60,6 +61,8 @@ OSM_NETCONVERT_OPTIONS: tuple[str, ...] = (
     "--no-turnarounds",
     "--keep-edges.by-vclass", "passenger",
 )
+
+log = logging.getLogger("edgeroute.scenario")
 
 
 class Scenario:
@@ -631,6 +634,25 @@ def _finish(work: Path, network: RoadNetwork, build: dict, seed: int, config: De
     (work / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
 
 
+#: A calibrated period whose load misses its target by more than this is reported (a warning in
+#: the build and in scenario.json).
+CALIBRATION_MISS_WARN = 0.10
+
+
+def calibration_miss(measured_running: float, target_running: float) -> str | None:
+    """A one-line warning when the calibrated load misses its target by more than 10 %, else None."""
+    if not target_running > 0:
+        return None
+    miss = measured_running / target_running - 1.0
+    if abs(miss) <= CALIBRATION_MISS_WARN + 1e-9:  # 10 % itself is within
+        return None
+    return (
+        f"calibrated demand misses its target by {miss:+.0%}: {measured_running:.0f} vehicles running on average in the "
+        f"measuring window against {target_running:.0f} wanted; results on this period run {'lighter' if miss < 0 else 'heavier'} "
+        "than the reference load (more calibration rounds or another seed may close the gap)"
+    )
+
+
 def _build_period(
     work: Path,
     network: RoadNetwork,
@@ -683,6 +705,9 @@ def _build_period(
     full_period = demand.measure_full_period(net_file, [work / VTYPES_FILE, work / files[1]], begin, reference, end, config, seed)
     first_estimate_s = history[0][0]
     target_at_reference = float(demand.target_running(reference, lane_length, profile, config.urban_density_factor))
+    miss = calibration_miss(history[best][1], target_in_window)
+    if miss is not None:
+        log.warning("%s: %s", period, miss)
     return {
         "reference": reference,
         "begin": begin,
@@ -700,6 +725,8 @@ def _build_period(
             "calibration_runs": [{"mean_trip_duration_s": round(d, 1), "mean_running_in_window": round(m, 1)} for d, m in history],
             "mean_trip_duration_s": round(trips.mean_trip_s, 1),
             "insertion_rate_at_reference_per_s": round(float(demand.insertion_rate(target_at_reference, trips.mean_trip_s)), 4),
+            "calibration_miss": round(history[best][1] / target_in_window - 1.0, 3),
+            "calibration_warning": miss,
         },
         "occupancy": occupancy,
         "full_period": full_period,

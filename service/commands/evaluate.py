@@ -18,6 +18,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--periods", default="afternoon,evening")
     p.add_argument("--seeds", type=int, default=5)
     p.add_argument("--requests", type=int, default=150, help="requests per episode")
+    p.add_argument(
+        "--allow-other-network", action="store_true",
+        help="accept bundles trained on another road network, to measure transfer (serving still refuses them)",
+    )
     p.set_defaults(handler=_run)
 
 
@@ -32,7 +36,8 @@ def _run(args: argparse.Namespace) -> int:
         scenario.begin_time(period)  # a misspelled period fails before any simulation starts
     if args.seeds < 1 or args.requests < 1:
         raise EdgerouteError("--seeds and --requests must be at least 1")
-    bundles = [load_bundle(b, expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec()) for b in args.bundles]
+    fingerprint = None if args.allow_other_network else scenario.network.fingerprint
+    bundles = [load_bundle(b, expected_fingerprint=fingerprint, expected_feature_spec=feature_spec()) for b in args.bundles]
     kinds = [b.manifest.kind for b in bundles]
     if kinds.count("generic") != 1:
         raise EdgerouteError(f"give exactly one generic bundle (got {kinds.count('generic')})")

@@ -271,7 +271,15 @@ class VehicleRuntime:
                 # The trip is over: its behaviour window is not needed again, but the plan's state
                 # stays, marked arrived, so the ETA check does not re-plan a parked vehicle from its
                 # origin (a state rebuilt from scratch would put it back on the route's first edge).
+                first_arrival = not self._states[vehicle_id].arrived
                 self._states[vehicle_id] = _VehicleState(plan_id=self._states[vehicle_id].plan_id, arrived=True)
+                if first_arrival:
+                    # An arrived trip is kept only a while (a vehicle reconnecting reads its last plan).
+                    resources = self._resources()
+                    try:
+                        await bounded(resources.stores.trips.retire(vehicle_id, resources.settings.arrived_trip_ttl_s), 2 * resources.settings.redis_timeout_s)
+                    except (EdgerouteError, OSError) as exc:
+                        log.warning("could not shorten the arrived trip of %s: %s", vehicle_id, exc)
             return result
 
     async def _telemetry(self, vehicle_id: str, body: TelemetryCreate) -> dict[str, Any]:

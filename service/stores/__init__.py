@@ -70,6 +70,7 @@ async def open_stores(
     namespace: str,
     timeout_s: float,
     push_queue_size: int = DEFAULT_PUSH_QUEUE_SIZE,
+    trip_ttl_s: float = 86_400.0,
 ) -> Stores:
     """Memory stores when ``redis_url`` is None, else Redis stores under ``namespace`` on that server.
 
@@ -83,7 +84,7 @@ async def open_stores(
     if redis_url is None:
         push = MemoryPushHub(queue_size=push_queue_size)
         return Stores(
-            profiles=MemoryProfileStore(), registry=MemoryBundleRegistry(), trips=MemoryTripStore(),
+            profiles=MemoryProfileStore(), registry=MemoryBundleRegistry(), trips=MemoryTripStore(trip_ttl_s=trip_ttl_s),
             push=push, jobs=MemoryJobStore(), backend="memory", _close=push.close,
         )
 
@@ -130,6 +131,6 @@ async def open_stores(
         return None
 
     return Stores(
-        profiles=RedisProfileStore(backend), registry=RedisBundleRegistry(backend), trips=RedisTripStore(backend),
+        profiles=RedisProfileStore(backend), registry=RedisBundleRegistry(backend), trips=RedisTripStore(backend, trip_ttl_s=trip_ttl_s),
         push=redis_push, jobs=RedisJobStore(backend), backend="redis", _close=close, _ping=ping, _durability=durability,
     )

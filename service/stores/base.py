@@ -279,7 +279,15 @@ class TripStore(Protocol):
     async def delete(self, vehicle_id: str) -> bool: ...
 
     async def next_plan_id(self, vehicle_id: str) -> int:
-        """A strictly increasing plan id per vehicle (survives across workers)."""
+        """A strictly increasing plan id per vehicle (survives across workers).
+
+        The counter and each stored trip expire the store's ``trip_ttl_s`` after their last write,
+        so a vehicle that stops planning leaves nothing behind; its next trip starts counting anew.
+        """
+        ...
+
+    async def retire(self, vehicle_id: str, ttl_s: float) -> None:
+        """Let the vehicle's trip expire within ``ttl_s`` (its vehicle arrived); never lengthens it."""
         ...
 
     async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:

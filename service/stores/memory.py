@@ -63,14 +63,14 @@ class MemoryProfileStore:
 
 
 class MemoryTripStore:
-    """Trips in a dict of JSON strings, a plan-id counter per vehicle that outlives its trips, and
-    each vehicle's owner in ``ExpiringTexts`` (on ``clock``)."""
+    """Trips, plan-id counters and owners in ``ExpiringTexts`` (on ``clock``): the same records and
+    lifetimes as the Redis store's keys (``trip_ttl_s`` after the last plan)."""
 
-    def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, *, trip_ttl_s: float = 86_400.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self._trip_ttl = ttl_seconds(trip_ttl_s)
         self._owners = ExpiringTexts(clock)
-        self._trips: dict[str, str] = {}
-        self._trip_plan_ids: dict[str, int] = {}  # plan id of each stored trip, so put need not decode it
-        self._plan_ids: dict[str, int] = {}
+        self._trips = ExpiringTexts(clock)
+        self._plan_ids = ExpiringTexts(clock)
 
     async def get(self, vehicle_id: str) -> dict[str, Any] | None:
         text = self._trips.get(check_id(vehicle_id, "vehicle id"))
@@ -81,21 +81,23 @@ class MemoryTripStore:
         text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
         plan_id = trip_plan_id(vehicle_id, trip)
         # No await from the comparison to the write: atomic among the loop's tasks, like the Redis script.
-        if self._trip_plan_ids.get(vehicle_id, -1) > plan_id:
+        stored = self._trips.get(vehicle_id)
+        if stored is not None and json.loads(stored).get("plan_id", -1) > plan_id:
             return False
-        self._trips[vehicle_id] = text
-        self._trip_plan_ids[vehicle_id] = plan_id
+        self._trips.put(vehicle_id, text, self._trip_ttl)
         return True
 
     async def delete(self, vehicle_id: str) -> bool:
-        self._trip_plan_ids.pop(check_id(vehicle_id, "vehicle id"), None)
-        return self._trips.pop(vehicle_id, None) is not None
+        return self._trips.pop(check_id(vehicle_id, "vehicle id"))
 
     async def next_plan_id(self, vehicle_id: str) -> int:
         check_id(vehicle_id, "vehicle id")
-        plan_id = self._plan_ids.get(vehicle_id, 0) + 1
-        self._plan_ids[vehicle_id] = plan_id
+        plan_id = int(self._plan_ids.get(vehicle_id) or 0) + 1
+        self._plan_ids.put(vehicle_id, str(plan_id), self._trip_ttl)
         return plan_id
+
+    async def retire(self, vehicle_id: str, ttl_s: float) -> None:
+        self._trips.shorten(check_id(vehicle_id, "vehicle id"), ttl_seconds(ttl_s))
 
     async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
         vehicle_owner_key(vehicle_id)  # refuses exactly the ids the Redis store cannot name
@@ -105,8 +107,7 @@ class MemoryTripStore:
         fresh = text is None
         if fresh:
             text = owner.to_json()
-            self._trips.pop(vehicle_id, None)
-            self._trip_plan_ids.pop(vehicle_id, None)
+            self._trips.pop(vehicle_id)
         self._owners.put(vehicle_id, text, lifetime)
         return VehicleOwner.from_json(text), fresh
 
@@ -122,8 +123,7 @@ class MemoryTripStore:
     async def release(self, vehicle_id: str) -> bool:
         vehicle_owner_key(vehicle_id)
         had = self._owners.pop(vehicle_id)
-        self._trips.pop(vehicle_id, None)
-        self._trip_plan_ids.pop(vehicle_id, None)
+        self._trips.pop(vehicle_id)
         return had
 
 
@@ -153,6 +153,12 @@ class ExpiringTexts:
         if entry is None or entry[1] <= self._clock():
             return None
         return entry[0]
+
+    def shorten(self, key: str, lifetime_s: int) -> None:
+        """Let the text expire ``lifetime_s`` from now unless it expires sooner already."""
+        text = self.get(key)
+        if text is not None and self._texts[key][1] > self._clock() + lifetime_s:
+            self.put(key, text, lifetime_s)
 
     def pop(self, key: str) -> bool:
         """Remove the text; True when it was there and alive (its heap entry is skipped later)."""

@@ -48,11 +48,11 @@ from models.keys import (
     bundle_records_key,
     bundle_versions_key,
     job_key,
-    plan_ids_key,
+    plan_id_key,
     profiles_key,
     push_channel,
     push_channel_pattern,
-    trips_key,
+    trip_key,
     vehicle_of_push_channel,
     vehicle_owner_key,
 )
@@ -172,72 +172,78 @@ class RedisProfileStore:
         return removed > 0
 
 
-# KEYS: trips. ARGV: vehicle id, trip JSON, its plan id. Returns 1 when stored, 0 when the stored
-# trip has a higher plan id. A stored value that is not a trip with a numeric plan id is replaced.
+# KEYS: the trip key. ARGV: trip JSON, its plan id, ttl (s). Returns 1 when stored, 0 when the stored
+# trip has a higher plan id (a newer plan won the race).
 _PUT_TRIP_LUA = """
-local existing = redis.call('HGET', KEYS[1], ARGV[1])
+local existing = redis.call('GET', KEYS[1])
 if existing then
   local ok, stored = pcall(cjson.decode, existing)
-  if ok and type(stored) == 'table' and type(stored['plan_id']) == 'number' and stored['plan_id'] > tonumber(ARGV[3]) then
+  if ok and type(stored) == 'table' and type(stored['plan_id']) == 'number' and stored['plan_id'] > tonumber(ARGV[2]) then
     return 0
   end
 end
-redis.call('HSET', KEYS[1], ARGV[1], ARGV[2])
+redis.call('SET', KEYS[1], ARGV[1], 'EX', ARGV[3])
 return 1
 """
 
 
-# KEYS: the vehicle's owner key, the trips hash. ARGV: owner JSON, ttl (s), vehicle id.
+# KEYS: the vehicle's owner key, its trip key. ARGV: owner JSON, ttl (s).
 # Returns {1 when this call registered the owner (and deleted the vehicle's trip) else 0, owner JSON}.
 # GETEX needs Redis 6.2 or newer.
 _CLAIM_LUA = """
 local fresh = 0
 if redis.call('SET', KEYS[1], ARGV[1], 'NX', 'EX', ARGV[2]) then
   fresh = 1
-  redis.call('HDEL', KEYS[2], ARGV[3])
+  redis.call('DEL', KEYS[2])
 end
 return {fresh, redis.call('GETEX', KEYS[1], 'EX', ARGV[2])}
 """
 
 
 class RedisTripStore:
-    """Trips in one hash (vehicle id -> JSON) and plan ids in another (HINCRBY, shared by all workers)."""
+    """A key per vehicle for its trip (JSON), its plan-id counter (INCR) and its owner, each with an
+    expiry: ``trip_ttl_s`` after the last plan for the trip and the counter."""
 
-    def __init__(self, backend: RedisBackend) -> None:
+    def __init__(self, backend: RedisBackend, *, trip_ttl_s: float) -> None:
         self._backend = backend
-        self._key = trips_key(backend.namespace)
-        self._plan_ids_key = plan_ids_key(backend.namespace)
+        self._trip_ttl = ttl_seconds(trip_ttl_s)
         self._put_script = backend.client.register_script(_PUT_TRIP_LUA)
         self._claim_script = backend.client.register_script(_CLAIM_LUA)
 
+    def _trip(self, vehicle_id: str) -> str:
+        return trip_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
+
     async def get(self, vehicle_id: str) -> dict[str, Any] | None:
-        text = await self._backend.call(self._backend.client.hget(self._key, check_id(vehicle_id, "vehicle id")))
+        text = await self._backend.call(self._backend.client.get(self._trip(vehicle_id)))
         return None if text is None else json.loads(text)
 
     async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
-        check_id(vehicle_id, "vehicle id")
+        key = self._trip(vehicle_id)
         text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
         plan_id = trip_plan_id(vehicle_id, trip)
         # One script: another worker's write cannot land between the comparison and this one.
-        stored = await self._backend.call(self._put_script(keys=[self._key], args=[vehicle_id, text, plan_id]))
+        stored = await self._backend.call(self._put_script(keys=[key], args=[text, plan_id, self._trip_ttl]))
         return stored == 1
 
     async def delete(self, vehicle_id: str) -> bool:
-        removed = await self._backend.call(self._backend.client.hdel(self._key, check_id(vehicle_id, "vehicle id")))
-        return removed > 0
+        return await self._backend.call(self._backend.client.delete(self._trip(vehicle_id))) > 0
 
     async def next_plan_id(self, vehicle_id: str) -> int:
-        # A retried HINCRBY may skip a number; ids stay strictly increasing, which is the contract.
-        return int(await self._backend.call(
-            self._backend.client.hincrby(self._plan_ids_key, check_id(vehicle_id, "vehicle id"), 1)
-        ))
+        key = plan_id_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
+        pipe = self._backend.client.pipeline(transaction=True)
+        pipe.incr(key)
+        pipe.expire(key, self._trip_ttl)
+        # A retried INCR may skip a number; ids stay strictly increasing, which is the contract.
+        plan_id, _ = await self._backend.call(pipe.execute())
+        return int(plan_id)
+
+    async def retire(self, vehicle_id: str, ttl_s: float) -> None:
+        await self._backend.call(self._backend.client.expire(self._trip(vehicle_id), ttl_seconds(ttl_s), lt=True))
 
     async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
         # One script: the owner, the deletion of a former owner's trip and the renewal land together.
-        fresh, text = await self._backend.call(
-            self._claim_script(keys=[key, self._key], args=[owner.to_json(), ttl_seconds(ttl_s), vehicle_id])
-        )
+        fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=[owner.to_json(), ttl_seconds(ttl_s)]))
         return VehicleOwner.from_json(text), fresh == 1
 
     async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
@@ -250,7 +256,7 @@ class RedisTripStore:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
         pipe = self._backend.client.pipeline(transaction=True)
         pipe.delete(key)
-        pipe.hdel(self._key, vehicle_id)
+        pipe.delete(self._trip(vehicle_id))
         removed, _ = await self._backend.call(pipe.execute())
         return removed > 0
 

@@ -490,3 +490,15 @@ def test_an_eta_replan_that_saves_too_little_is_not_pushed(api: Api) -> None:
         assert ack["type"] == "telemetry" and ack["replanned"] is False  # no plan came before the answer
     trip = api.client.get("/v1/vehicles/car-eta-all/trip", headers=UNBOUND).json()
     assert trip["plan_id"] == first["trip"]["plan_id"] and trip["reason"] == "initial"
+
+
+def test_a_trip_whose_vehicle_arrived_expires_after_the_arrived_ttl(api_factory: Any) -> None:
+    api = api_factory(arrived_trip_ttl_s=1)
+    route = start_trip(api, "car-done")["route"]
+    for n, edge in enumerate(route["edges"]):
+        answer = api.client.post("/v1/vehicles/car-done/telemetry", json={"edge": edge, "speed": 9.0, "timestamp": float(n)}, headers=UNBOUND)
+        assert answer.status_code == 200, answer.text
+    assert answer.json()["arrived"] is True
+    assert api.client.get("/v1/vehicles/car-done/trip", headers=UNBOUND).status_code == 200  # still readable a moment
+    time.sleep(1.3)
+    assert_problem(api.client.get("/v1/vehicles/car-done/trip", headers=UNBOUND), 404)

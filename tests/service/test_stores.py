@@ -178,6 +178,29 @@ async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: Op
     assert outcomes[order.index(9)] is True
 
 
+async def test_trips_and_plan_ids_expire_after_their_last_plan_and_an_arrival_shortens_a_trip(open_test_stores: OpenStores) -> None:
+    stores = await open_test_stores(trip_ttl_s=2)
+    if stores.backend == "memory":
+        now = [1_000.0]
+        trips: Any = MemoryTripStore(trip_ttl_s=2, clock=lambda: now[0])
+
+        async def elapse(seconds: float) -> None:
+            now[0] += seconds
+    else:
+        trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
+    assert await trips.next_plan_id("veh-1") == 1
+    assert await trips.put("veh-1", {"plan_id": 1, "edges": ["e1"]}) is True
+    assert await trips.put("veh-2", {"plan_id": 1, "edges": ["e2"]}) is True
+    await trips.retire("veh-2", 1)  # arrived: kept a second
+    await trips.retire("veh-1", 3600)  # never lengthens a trip
+    await elapse(1.3)
+    assert await trips.get("veh-2") is None
+    assert (await trips.get("veh-1"))["edges"] == ["e1"]
+    await elapse(1.0)
+    assert await trips.get("veh-1") is None  # idle past trip_ttl_s: gone, and so is its counter
+    assert await trips.next_plan_id("veh-1") == 1
+
+
 # ---- vehicle owners -----------------------------------------------------------------------------
 
 ALICE_OWNER = VehicleOwner(key_id="a" * 32, driver_id="alice")

@@ -241,3 +241,17 @@ def test_figures_are_rendered_in_memory_and_written_whole(tmp_path: Path) -> Non
     with pytest.raises(ValueError, match="no suffix"):
         save_figure(fig, tmp_path / "figure")
     assert [p.name for p in tmp_path.iterdir()] == ["time_diff_cdf.png"]
+
+
+@pytest.mark.sumo
+def test_evaluate_takes_another_networks_bundle_only_behind_the_transfer_flag(default_scenario_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main as cli
+
+    crop_bundle = Path(__file__).resolve().parents[2] / "bundles" / "lust-crop" / "generic.bundle"
+    args = ["evaluate", "--scenario", str(default_scenario_dir), "--bundles", str(crop_bundle), "--seeds", "1", "--requests", "3",
+            "--periods", "afternoon", "--out", str(tmp_path)]  # fmt: skip
+    assert cli(args) == 2
+    assert "was trained on network" in capsys.readouterr().err
+    assert cli([*args, "--allow-other-network"]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert list(report["transferred"]) == ["generic@1"] and "**Transfer:** generic@1" in (tmp_path / "report.md").read_text()

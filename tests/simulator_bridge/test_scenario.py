@@ -327,3 +327,17 @@ def test_existing_non_scenario_folder_is_not_overwritten(tmp_path: Path) -> None
     with pytest.raises(ScenarioError, match="not a scenario folder"):
         build_default_scenario(target, config=QUICK_DEMAND)
     assert (target / "notes.txt").read_text() == "keep me"
+
+
+def test_a_calibration_that_misses_its_target_by_over_ten_percent_is_named() -> None:
+    from simulator_bridge.scenario import calibration_miss
+
+    assert calibration_miss(185.0, 250.0) == (
+        "calibrated demand misses its target by -26%: 185 vehicles running on average in the measuring window against "
+        "250 wanted; results on this period run lighter than the reference load (more calibration rounds or another "
+        "seed may close the gap)"
+    )
+    assert calibration_miss(226.0, 250.0) is None  # -9.6 %
+    assert calibration_miss(275.0, 250.0) is None  # +10 % exactly
+    assert "+12%" in (calibration_miss(280.0, 250.0) or "") and "heavier" in (calibration_miss(280.0, 250.0) or "")
+    assert calibration_miss(10.0, 0.0) is None
