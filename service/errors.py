@@ -146,7 +146,70 @@ async def _http_exception(request: Request, exc: StarletteHTTPException) -> JSON
     detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     slug = getattr(exc, "slug", None)
     extensions = getattr(exc, "extensions", {})
-    return problem_response(exc.status_code, detail, slug=slug, instance=_instance(request), headers=exc.headers, **extensions)
+    headers = exc.headers
+    if exc.status_code == 405:
+        # Starlette names the methods of the first route whose path matched; the path may have others.
+        headers = {**(headers or {}), "Allow": ", ".join(allowed_methods(request))}
+    return problem_response(exc.status_code, detail, slug=slug, instance=_instance(request), headers=headers, **extensions)
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route of the app serves at this request's path (for a 405's ``Allow``)."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    scope = {**request.scope, "method": "__ANY__"}
+    pending = list(request.app.routes)
+    while pending:
+        route = pending.pop()
+        nested = getattr(route, "original_router", None)
+        if nested is not None:
+            pending += nested.routes
+            continue
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(scope)[0] is not Match.NONE:
+            methods |= set(route_methods)
+    return sorted(methods)
+
+
+#: Error statuses the API can answer on any operation, each as an RFC 9457 problem.
+DOCUMENTED_PROBLEMS: dict[int, str] = {
+    400: "Bad request (a body that does not parse)",
+    401: "No valid API key",
+    403: "The key may not do this",
+    404: "Not found",
+    409: "Conflict with the stored state",
+    413: "The body is over the limit",
+    422: "The request is well-formed but cannot be served as it stands",
+    503: "A store, the live state or the models are not available; retry (Retry-After)",
+}
+
+PROBLEM_SCHEMA = {
+    "type": "object",
+    "description": "RFC 9457 problem details",
+    "properties": {
+        "type": {"type": "string"},
+        "title": {"type": "string"},
+        "status": {"type": "integer"},
+        "detail": {"type": "string"},
+        "instance": {"type": "string"},
+    },
+    "required": ["type", "title", "status", "detail"],
+}
+
+
+def document_problems(schema: dict[str, Any]) -> dict[str, Any]:
+    """The OpenAPI document with every operation's error answers as application/problem+json
+    (FastAPI documents only its own 422, as application/json)."""
+    schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = PROBLEM_SCHEMA
+    problem = {PROBLEM_CONTENT_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for item in schema.get("paths", {}).values():
+        for operation in item.values():
+            responses = operation.setdefault("responses", {})
+            for status, description in DOCUMENTED_PROBLEMS.items():
+                entry = responses.setdefault(str(status), {"description": description})
+                entry["content"] = problem
+    return schema
 
 
 async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -171,7 +234,15 @@ async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    """Register the problem+json handlers on ``app`` (see the module docstring)."""
+    """Register the problem+json handlers on ``app`` (see the module docstring), and document them."""
+    build_schema = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = document_problems(build_schema())
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     app.add_exception_handler(StarletteHTTPException, _http_exception)  # type: ignore[arg-type]
     app.add_exception_handler(RequestValidationError, _validation)  # type: ignore[arg-type]
     app.add_exception_handler(EdgerouteError, _edgeroute)  # type: ignore[arg-type]

@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import tempfile
 import uuid
 import xml.etree.ElementTree as ET
 from collections import Counter
@@ -138,13 +139,13 @@ def read_trips(route_file: Path) -> list[PlannedTrip]:
 def scale_trips(trips: Sequence[PlannedTrip], scale: float, seed: int) -> list[PlannedTrip]:
     """``scale`` times the demand: each trip ``floor(scale)`` times, and once more with the
     fractional part as probability (a seeded draw per trip), as SUMO's ``--scale`` does; copies
-    depart with their original, under ids ``<id>~<n>``."""
+    depart with their original, under ids ``<id>.copy<n>`` (ids the API accepts as vehicle ids)."""
     whole, fraction = int(math.floor(scale)), scale - math.floor(scale)
     scaled: list[PlannedTrip] = []
     for trip in trips:
         copies = whole + (1 if unit_hash(seed, "scale", trip.vehicle_id) < fraction else 0)
         for n in range(copies):
-            scaled.append(trip if n == 0 else PlannedTrip(f"{trip.vehicle_id}~{n}", trip.depart_s, trip.type_id, trip.edges))
+            scaled.append(trip if n == 0 else PlannedTrip(f"{trip.vehicle_id}.copy{n}", trip.depart_s, trip.type_id, trip.edges))
     scaled.sort(key=lambda t: (t.depart_s, t.vehicle_id))
     return scaled
 
@@ -227,6 +228,14 @@ class Episode:
     teleports: int
     wall_s: float
     failures: list[str] = field(default_factory=list)
+
+    @property
+    def key(self) -> tuple[str, int, float, str]:
+        return (self.level, self.seed, self.share, self.policy)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Episode":
+        return cls(**{**data, "trips": [TripOutcome(**t) for t in data["trips"]]})
 
 
 class _Tracker:
@@ -488,32 +497,60 @@ def evaluate_closed_loop(
     redis_url: str,
     bundles_dir: Path,
     log: Callable[[str], None] = print,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Every policy at every share, level and seed; writes report.json, report.md, trips.csv and the
-    figure under ``out`` and returns the report."""
+    figure under ``out`` and returns the report. Each episode is journalled to ``episodes.jsonl`` as
+    it ends; ``resume`` reuses the journalled ones instead of running them again."""
     scenario.reference_time(config.period)  # a misspelled period fails before anything runs
     out.mkdir(parents=True, exist_ok=True)
-    work = out / "demand"
-    work.mkdir(exist_ok=True)
+    journal = out / "episodes.jsonl"
+    done = {e.key: e for e in _read_journal(journal)} if resume else {}
+    if not resume:
+        journal.unlink(missing_ok=True)
     episodes: list[Episode] = []
-    for level in config.levels:
-        for share in config.shares:
-            for seed in config.seeds:
-                for policy in config.policies:
-                    episode = run_episode(
-                        scenario, config, level=level, seed=seed, share=share, policy=policy,
-                        redis_url=redis_url, bundles_dir=bundles_dir, work=work,
-                    )  # fmt: skip
-                    episodes.append(episode)
-                    summary = summarise_episodes([episode])
-                    log(
-                        f"{level} p={share:g} seed={seed} {policy}: routed {summary['routed']['trips']}, "
-                        f"arrived {summary['routed']['arrived_share'] or 0:.1%}, realized mean {summary['routed']['realized_s']['mean'] or float('nan'):.1f} s, "
-                        f"city {summary['city']['trip_time_at_limit_s']['mean'] or float('nan'):.1f} s ({episode.wall_s:.0f} s wall)"
-                    )
+    with tempfile.TemporaryDirectory(prefix="edgeroute-closed-loop-") as work:
+        for level in config.levels:
+            for share in config.shares:
+                for seed in config.seeds:
+                    for policy in config.policies:
+                        episode = done.get((level, seed, share, policy))
+                        if episode is None:
+                            episode = run_episode(
+                                scenario, config, level=level, seed=seed, share=share, policy=policy,
+                                redis_url=redis_url, bundles_dir=bundles_dir, work=Path(work),
+                            )  # fmt: skip
+                            # One line per episode as it ends: an interrupted evaluation keeps what it ran (--resume).
+                            with journal.open("a") as fh:
+                                fh.write(json.dumps(asdict(episode), separators=(",", ":")) + "\n")
+                        episodes.append(episode)
+                        log(_episode_line(episode))
     report = build_report(scenario, config, episodes)
     write_report(report, episodes, out)
     return report
+
+
+def _episode_line(episode: Episode) -> str:
+    summary = summarise_episodes([episode])
+    routed, city = summary["routed"], summary["city"]
+    unserved = f", {len(episode.failures)} routed trips NOT SERVED" if episode.failures else ""
+    return (
+        f"{episode.level} p={episode.share:g} seed={episode.seed} {episode.policy}: routed {routed['trips']}, "
+        f"arrived {routed['arrived_share'] or 0:.1%}, realized mean {routed['realized_s']['mean'] or float('nan'):.1f} s, "
+        f"city {city['trip_time_at_limit_s']['mean'] or float('nan'):.1f} s ({episode.wall_s:.0f} s wall){unserved}"
+    )
+
+
+def _read_journal(path: Path) -> list[Episode]:
+    if not path.is_file():
+        return []
+    episodes: list[Episode] = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        try:
+            episodes.append(Episode.from_dict(json.loads(line)))
+        except (ValueError, TypeError, KeyError) as exc:  # a line cut short by an interruption
+            raise ClosedLoopError(f"{path}:{number} is not an episode ({exc}); delete the line or run without --resume") from None
+    return episodes
 
 
 def build_report(scenario: Scenario, config: ClosedLoopConfig, episodes: Sequence[Episode]) -> dict[str, Any]:
@@ -576,6 +613,9 @@ def render_markdown(report: dict[str, Any]) -> str:
         "(realized: arrived under both), with 95% intervals.",
         "",
     ]
+    unserved = sum(cell["failures"] for cell in report["cells"])
+    if unserved:
+        lines += [f"**{unserved} routed trips were not served** (the node refused their route): they count as not arrived.", ""]
     for level, scale in config["levels"].items():
         lines += [f"## {level} demand (scale {scale:g})", ""]
         lines += [

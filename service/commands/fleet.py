@@ -65,6 +65,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--telemetry-period-s", type=float, default=5.0)
     p.add_argument("--background-rerouting", type=float, default=0.0, help="share of background trips with SUMO's rerouting device")
     p.add_argument("--service-env", action="append", default=[], metavar="NAME=VALUE", help="a setting of the served node (repeatable)")
+    p.add_argument("--resume", action="store_true", help="reuse the episodes already journalled in --out/episodes.jsonl")
     p.add_argument("--redis", help="Redis URL for the node and the state bus (default: a throwaway redis-server on loopback)")
     p.set_defaults(handler=_evaluate)
 
@@ -118,10 +119,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     scenario = Scenario.load(args.scenario)
     scenario.reference_time(config.period)
     if args.redis:
-        evaluate_closed_loop(scenario, config, args.out, redis_url=args.redis, bundles_dir=args.bundles)
+        evaluate_closed_loop(scenario, config, args.out, redis_url=args.redis, bundles_dir=args.bundles, resume=args.resume)
     else:
         with throwaway_redis() as url:
-            evaluate_closed_loop(scenario, config, args.out, redis_url=url, bundles_dir=args.bundles)
+            evaluate_closed_loop(scenario, config, args.out, redis_url=url, bundles_dir=args.bundles, resume=args.resume)
     print((args.out / "report.md").read_text())
     print(f"wrote {args.out}/report.json, report.md, trips.csv and realized_vs_share.png")
     return 0

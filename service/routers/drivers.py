@@ -228,7 +228,11 @@ async def _spool(request: Request) -> tuple[Path, int]:
     response_model=TrajectoryResultPublic,
     responses={202: {"model": JobPublic, "description": "a large upload, profiled in the background"}},
     summary="Upload a driving history (CSV or JSON Lines) and derive the driver's profile",
-)
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "text/csv": {"schema": {"type": "string", "minLength": 1}},
+        "application/x-ndjson": {"schema": {"type": "string", "minLength": 1}},
+    }}},
+)  # fmt: skip
 async def upload_trajectories(
     driver_id: DriverIdPath,
     request: Request,

@@ -92,7 +92,13 @@ async def _remove_unactivated(registry: BundleRegistry, bundle_id: str, version:
         log.exception("could not remove bundle %s@%s after its activation failed", bundle_id, version)
 
 
-@router.post("/models", status_code=201, response_model=ModelPublic, summary="Upload a model bundle")
+@router.post(
+    "/models", status_code=201, response_model=ModelPublic, summary="Upload a model bundle",
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/zip": {"schema": {"type": "string", "format": "binary", "minLength": 1}},
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary", "minLength": 1}},
+    }}},
+)  # fmt: skip
 async def upload_model(
     request: Request,
     principal: OperatorAuth,

@@ -4,6 +4,7 @@ and a short real run (SUMO, a served node on Redis) writes a complete report wit
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -38,7 +39,10 @@ def test_scaling_copies_each_trip_by_the_whole_part_and_draws_the_fraction_per_t
     trips = [PlannedTrip(f"v{n}", float(n), "car", ("a", "b")) for n in range(2000)]
     assert scale_trips(trips, 1.0, seed=1) == trips
     doubled = scale_trips(trips, 2.0, seed=1)
-    assert len(doubled) == 4000 and {t.vehicle_id for t in doubled} >= {"v7", "v7~1"}
+    assert len(doubled) == 4000 and {t.vehicle_id for t in doubled} >= {"v7", "v7.copy1"}
+    from service.schemas import ID_PATTERN
+
+    assert all(re.fullmatch(ID_PATTERN, t.vehicle_id) for t in doubled)  # the service takes them as vehicle ids
     heavy = scale_trips(trips, 1.3, seed=1)
     assert 2450 < len(heavy) < 2750  # 2000 + Binomial(2000, 0.3)
     assert heavy == scale_trips(trips, 1.3, seed=1) and heavy != scale_trips(trips, 1.3, seed=2)
@@ -109,7 +113,9 @@ def test_measures_count_trips_that_never_arrived_at_the_limit_and_pair_trip_by_t
 
 @pytest.mark.sumo
 @pytest.mark.redis
-def test_a_short_closed_loop_run_applies_replans_and_writes_a_complete_report(scenario: Scenario, redis_url: str, tmp_path: Path) -> None:
+def test_a_short_closed_loop_run_applies_replans_and_writes_a_complete_report(
+    scenario: Scenario, redis_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # A tiny ETA margin makes the node re-plan streaming vehicles, so applied re-plans are certain.
     config = ClosedLoopConfig(
         levels={"calibrated": 1.0}, shares=(0.1,), policies=("model", "fastest", "sumo-rerouting"), seeds=(3,),
@@ -131,4 +137,14 @@ def test_a_short_closed_loop_run_applies_replans_and_writes_a_complete_report(sc
     assert cells["fastest"]["routed"]["replans_per_vehicle"] == {}  # it plans once
     assert cells["model"]["versus"]["fastest"]["routed"]["realized_s"]["trips"] > 0
     assert "sumo-rerouting" in cells["model"]["versus"] and set(POLICIES) >= set(cells)
-    assert "| 0.1 | model |" in (tmp_path / "report.md").read_text()
+    assert "| 0.1 | model |" in (tmp_path / "report.md").read_text() and "not served" not in (tmp_path / "report.md").read_text()
+    assert all(c["failures"] == 0 and c["routed"]["served_share"] == 1.0 for c in report["cells"])
+    # Resumed: every episode comes from the journal, none runs again, and the report is the same.
+    import simulator_bridge.closed_loop as closed_loop
+
+    def must_not_run(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a journalled episode ran again")
+
+    monkeypatch.setattr(closed_loop, "run_episode", must_not_run)
+    again = evaluate_closed_loop(scenario, config, tmp_path, redis_url=redis_url, bundles_dir=REPO / "bundles" / "default", log=lambda _: None, resume=True)
+    assert json.loads(json.dumps(again["cells"])) == json.loads(json.dumps(report["cells"]))
