@@ -41,6 +41,9 @@ bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/drivers.py
 	$(BIN)/python bench/drivers_sumo.py --hours 8
 	$(BIN)/python bench/drivers_sumo.py --hours 24 --periods morning afternoon evening --out bench/drivers_sumo_allday.json
+	# Closed loop, one seed (about 5 minutes; docs/closed-loop.md gives the full run's command).
+	$(BIN)/edgeroute fleet evaluate --scenario scenarios/bench-lust-crop --bundles bundles/lust-crop \
+	    --levels calibrated=1.0,heavy=1.3 --shares 0.3 --seeds 5000 --window-s 600 --drain-s 600 --out bench/closed-loop
 
 clean-scenarios:
 	rm -rf scenarios

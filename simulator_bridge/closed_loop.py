@@ -179,7 +179,10 @@ def episode_demand(scenario: Scenario, config: ClosedLoopConfig, scale: float, s
     window = (start, start + config.window_s)
     trips = [t for t in trips if t.depart_s < window[1]]
     in_window = [t for t in trips if t.depart_s >= window[0]]
-    routed = [t for t in in_window if unit_hash(seed, "routed", t.vehicle_id) < share]
+    network = scenario.network
+    # A trip that ends at the junction it starts from (a loop) has no route to ask for: background.
+    routable = [t for t in in_window if network.edge_from[network.edge_index[t.edges[0]]] != network.edge_to[network.edge_index[t.edges[-1]]]]
+    routed = [t for t in routable if unit_hash(seed, "routed", t.vehicle_id) < share]
     routed_ids = {t.vehicle_id for t in routed}
     background = {
         t.vehicle_id for t in trips if t.vehicle_id not in routed_ids and unit_hash(seed, "background-rerouting", t.vehicle_id) < config.background_rerouting_share

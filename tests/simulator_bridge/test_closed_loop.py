@@ -63,7 +63,10 @@ def test_every_policy_of_a_seed_routes_the_same_trips_of_the_window(scenario: Sc
     more = episode_demand(scenario, config, 1.0, seed=7, share=0.6)
     assert {t.vehicle_id for t in demand.routed} <= {t.vehicle_id for t in more.routed}  # shares nest
     everyone = episode_demand(scenario, config, 1.0, seed=7, share=1.0)
-    assert everyone.routed == in_window and everyone.background_rerouting == set()
+    net = scenario.network
+    loops = [t for t in in_window if net.edge_from[net.edge_index[t.edges[0]]] == net.edge_to[net.edge_index[t.edges[-1]]]]
+    assert everyone.routed == [t for t in in_window if t not in loops]  # a loop has no route to ask for
+    assert everyone.background_rerouting == set()
     with_apps = episode_demand(scenario, ClosedLoopConfig(window_s=300.0, background_rerouting_share=0.5), 1.0, seed=7, share=0.3)
     assert not with_apps.background_rerouting & {t.vehicle_id for t in with_apps.routed}
     assert 0.4 < len(with_apps.background_rerouting) / (len(with_apps.trips) - len(with_apps.routed)) < 0.6
