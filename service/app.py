@@ -29,15 +29,17 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from models.errors import EdgerouteError
 from models.network import RoadNetwork
+from service.bridge_process import SupervisedBridge
 from service.deps import KeyRing, Resources
 from service.errors import ProblemError, install_error_handlers, problem_response
-from service.bridge_process import SupervisedBridge
+from service.jobs import JobRunner
 from service.live_state import BusFollower, LiveState
 from service.metrics import Metrics
 from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
 from service.routers import drivers, models as models_router, ops, routes, vehicles
 from service.settings import Settings, load_settings
+from service.vehicles import VehicleRuntime
 from service.stores.base import BundleConflictError, BundleRecord
 
 log = logging.getLogger("edgeroute.service")
@@ -284,8 +286,8 @@ async def open_resources(settings: Settings) -> Resources:
             watcher=watcher,
             metrics=metrics,
             keys=KeyRing(settings),
-            jobs=drivers.JobRunner(lambda: holder["r"]),
-            vehicles=vehicles.VehicleRuntime(lambda: holder["r"]),
+            jobs=JobRunner(lambda: holder["r"]),
+            vehicles=VehicleRuntime(lambda: holder["r"]),
             mode="embedded" if settings.embedded else "edge",
         )
         holder["r"] = resources

@@ -24,7 +24,7 @@ import hashlib
 import hmac
 import ipaddress
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Protocol
+from typing import Annotated, Any, Literal, Protocol
 
 from fastapi import Depends
 from starlette.requests import HTTPConnection
@@ -35,13 +35,12 @@ from service.live_state import LiveState
 from service.metrics import Metrics
 from service.planner import Planner
 from service.registry_watcher import RegistryWatcher
+from service.jobs import JobRunner
 from service.settings import Settings
 from service.stores import Stores
 from service.stores.base import BundleRegistry, ProfileStore, PushHub, TripStore, VehicleOwner
+from service.vehicles import VehicleRuntime
 
-if TYPE_CHECKING:  # both routers import this module
-    from service.routers.drivers import JobRunner
-    from service.routers.vehicles import VehicleRuntime
 
 Role = Literal["vehicle", "operator"]
 
@@ -280,9 +279,7 @@ PushDep = Annotated[PushHub, Depends(get_push)]
 LiveStateDep = Annotated[LiveState, Depends(get_live_state)]
 WatcherDep = Annotated[RegistryWatcher, Depends(get_watcher)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
-# Forward references: the runtimes live in the routers that import this module. FastAPI needs only
-# the ``Depends`` of these parameters, not their types.
-JobsDep = Annotated["JobRunner", Depends(get_jobs)]
-VehiclesDep = Annotated["VehicleRuntime", Depends(get_vehicles)]
+JobsDep = Annotated[JobRunner, Depends(get_jobs)]
+VehiclesDep = Annotated[VehicleRuntime, Depends(get_vehicles)]
 VehicleAuth = Annotated[Principal, Depends(require_vehicle)]
 OperatorAuth = Annotated[Principal, Depends(require_operator)]

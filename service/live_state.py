@@ -25,7 +25,6 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from models.errors import EdgerouteError, SnapshotFormatError
 from models.network import RoadNetwork

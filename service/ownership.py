@@ -22,6 +22,7 @@ from service.deps import Principal
 from service.errors import ProblemError
 from service.settings import Settings
 from service.stores.base import TripStore, VehicleOwner, bounded
+from service.trips import no_trip
 
 
 #: How often, at most, an open stream renews its vehicle id and checks it is still its key's.
@@ -32,10 +33,6 @@ class _Forgetting(Protocol):
     """The per-worker vehicle runtime: what this worker remembers about a vehicle."""
 
     def forget(self, vehicle_id: str) -> None: ...
-
-
-def no_trip(vehicle_id: str) -> ProblemError:
-    return ProblemError(404, f"vehicle {vehicle_id!r} has no trip; POST /v1/routes with its vehicle_id first", slug="no-trip")
 
 
 def check_driver(principal: Principal, driver_id: str | None) -> str | None:

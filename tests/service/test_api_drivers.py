@@ -201,7 +201,7 @@ def test_a_job_that_cannot_be_recorded_leaves_no_upload_behind(api: Api, monkeyp
 def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: Api, monkeypatch: Any, tmp_path: Any) -> None:
     import threading
 
-    import service.routers.drivers as drivers
+    import service.jobs as jobs
 
     runner = api.resources.jobs
     portal = api.client.portal  # type: ignore[union-attr]
@@ -211,7 +211,7 @@ def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: 
         release.wait(30)
         raise AssertionError("the job should have been cancelled")
 
-    monkeypatch.setattr(drivers, "_profile", slow_profile)
+    monkeypatch.setattr(jobs, "profile_file", slow_profile)
     never_started, running = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
     for path in (never_started, running):
         path.write_bytes(b"{}\n")

@@ -17,7 +17,7 @@ from models.profiling import DriverProfile
 from models.snapshot import Snapshot
 from service import replan
 from service.app import create_app
-from service.routers.drivers import _store_derived
+from service.jobs import store_derived
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -81,7 +81,7 @@ def test_telemetry_by_position_is_located_on_the_route(api: Api) -> None:
 
 
 def test_vehicle_state_is_dropped_on_arrival_and_capped_least_recently_used_first(api: Api, monkeypatch: Any) -> None:
-    import service.routers.vehicles as vehicles
+    import service.vehicles as vehicles
 
     runtime = api.resources.vehicles
     trips = {v: start_trip(api, v)["route"] for v in ("car-a", "car-b", "car-c", "car-d")}
@@ -373,7 +373,7 @@ def store_profile_normal_on(api: Api, driver_id: str, road: dict[str, str]) -> N
         normal_share=0.25,
         counts={attribute: {value: {"traversals": 20, "normal": 19}} for attribute, value in road.items()},
     )
-    api.client.portal.call(_store_derived, api.resources.stores.profiles, driver_id, profile.to_dict(), {"source": "test"})  # type: ignore[union-attr]
+    api.client.portal.call(store_derived, api.resources.stores.profiles, driver_id, profile.to_dict(), {"source": "test"})  # type: ignore[union-attr]
 
 
 def drive_over_websocket(ws: Any, make_sample: Any, edge: str, start: float, count: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
