@@ -97,6 +97,12 @@ class SupervisedBridge:
         return self
 
     @property
+    def hang_limit_s(self) -> float:
+        """Silence after which a running child counts as hung: ``hang_after_s``, or three snapshot
+        intervals when the bridge is paced slower than one snapshot in ``hang_after_s / 3``."""
+        return max(self.hang_after_s, 3.0 / self.speed)
+
+    @property
     def status(self) -> str | None:
         """Why the bridge is not publishing right now (None when it is)."""
         if self.publishing:
@@ -109,7 +115,11 @@ class SupervisedBridge:
         backoff = 1.0
         while not self._stop.is_set():
             published_before = self.published
-            failure = self._run_child()
+            try:
+                failure = self._run_child()
+            except Exception as exc:  # a child that cannot start, a snapshot that does not decode
+                log.exception("embedded bridge supervisor")
+                failure = f"{type(exc).__name__}: {exc}"
             if self._stop.is_set():
                 return
             self.publishing = False
@@ -122,14 +132,17 @@ class SupervisedBridge:
     def _run_child(self) -> str:
         """Run one child until it fails; what happened to it."""
         receiver, sender = self._context.Pipe(duplex=False)
+        self.publishing = False
         child = self._context.Process(
             target=run_bridge_child,
             args=(str(self.scenario_dir), self.period, self.speed, self.seed, self.last_seq + 1, sender),
             name="edgeroute-bridge",
             daemon=True,
         )
-        child.start()
-        sender.close()  # the child holds the only writer: its exit ends the pipe
+        try:
+            child.start()
+        finally:
+            sender.close()  # the child holds the only writer: its exit ends the pipe
         self.child = child
         deadline = time.monotonic() + self.startup_grace_s
         try:
@@ -143,11 +156,11 @@ class SupervisedBridge:
                     snapshot = Snapshot.from_bytes(payload)
                     self.bus.publish(snapshot)
                     self.last_seq, self.published, self.publishing = int(snapshot.seq), self.published + 1, True
-                    deadline = time.monotonic() + self.hang_after_s
+                    deadline = time.monotonic() + self.hang_limit_s
                 elif not child.is_alive():
                     return f"SUMO exited (exit code {child.exitcode})"
                 elif time.monotonic() >= deadline:
-                    return f"SUMO sent no snapshot for {self.hang_after_s if self.published else self.startup_grace_s:g} s (hung)"
+                    return f"SUMO sent no snapshot for {self.hang_limit_s if self.publishing else self.startup_grace_s:g} s (hung)"
             return "stopped"
         finally:
             receiver.close()

@@ -26,7 +26,7 @@ from service.trips import no_trip
 
 
 #: How often, at most, an open stream renews its vehicle id and checks it is still its key's.
-HOLD_CHECK_MAX_S = 60.0
+HOLD_CHECK_MAX_S = 10.0
 
 
 class _Forgetting(Protocol):
@@ -61,12 +61,14 @@ async def use_vehicle(
     register: bool,
     driver_id: str | None = None,
     runtime: _Forgetting | None = None,
+    renew: bool = True,
 ) -> VehicleOwner | None:
     """Check that ``principal`` may use ``vehicle_id``; its owner of record (None: unregistered).
 
     ``register`` (routes and streams) makes the caller the owner of an id nobody holds, for
     ``driver_id`` (a vehicle key's own driver when None), and clears what a former owner left under
-    it (the store deletes the trip with the claim; ``runtime`` forgets this worker's state). Without it (reading a trip,
+    it (the store deletes the trip with the claim; ``runtime`` forgets this worker's state).
+    ``renew=False`` checks without keeping the id registered any longer (a check per pushed plan). Without it (reading a trip,
     telemetry) an unregistered id is 404 for vehicle keys, as it has no trip of theirs.
     403 for another key's vehicle; StoreUnavailableError (503) when the store does not answer.
     """
@@ -78,8 +80,7 @@ async def use_vehicle(
         if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
             runtime.forget(vehicle_id)
     else:
-        # An operator's look does not keep an id registered: only its owner's use does.
-        owner = await bounded(trips.owner(vehicle_id, None if principal.is_operator else ttl_s), timeout_s)
+        owner = await bounded(trips.owner(vehicle_id, None), timeout_s)
         if owner is None:
             if principal.is_operator:
                 return None
@@ -90,6 +91,9 @@ async def use_vehicle(
             f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
             slug="forbidden",
         )
+    if renew and not register and owner.key_id == principal.key_id:
+        # Only the owner's own use keeps the id registered (not an operator's look, not a rival's try).
+        await bounded(trips.owner(vehicle_id, ttl_s), timeout_s)
     return owner
 
 

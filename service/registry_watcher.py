@@ -122,6 +122,9 @@ class RegistryWatcher:
                     await self._store_lost(generation)
                     generation = await self.registry.generation()
                 active = await self.registry.active()
+                if self._recovering and not active and self.reseed is not None:
+                    await self.reseed()  # the last attempt put nothing back: try again
+                    active = await self.registry.active()
                 new_set = await self.build(active)
                 if self._recovering and new_set.empty and not self._current.empty:
                     raise BundleError(f"the registry is empty after losing its data (generation {generation}); the shipped bundles are not back yet")

@@ -256,12 +256,13 @@ class VehicleRuntime:
         """Handle one sample: locate the vehicle, update its behaviour, and re-plan when a trigger fires."""
         async with self._lock(vehicle_id):
             result = await self._telemetry(vehicle_id, body)
-            if result["arrived"]:
+            state = self._states.get(vehicle_id)  # a new trip or a release may have dropped it meanwhile
+            if result["arrived"] and state is not None:
                 # The trip is over: its behaviour window is not needed again, but the plan's state
                 # stays, marked arrived, so the ETA check does not re-plan a parked vehicle from its
                 # origin (a state rebuilt from scratch would put it back on the route's first edge).
-                first_arrival = not self._states[vehicle_id].arrived
-                self._states[vehicle_id] = _VehicleState(plan_id=self._states[vehicle_id].plan_id, arrived=True)
+                first_arrival = not state.arrived
+                self._states[vehicle_id] = _VehicleState(plan_id=state.plan_id, arrived=True)
                 if first_arrival:
                     # An arrived trip is kept only a while (a vehicle reconnecting reads its last plan).
                     resources = self._resources()

@@ -122,6 +122,12 @@ async def vehicle_events(
                     continue
                 except (StopAsyncIteration, SubscriptionDroppedError):
                     break
+                try:  # each plan goes only to a stream whose key still holds the id
+                    await use_vehicle(principal, trips, vehicle_id, settings, register=False, renew=False)
+                except ProblemError:
+                    break
+                except EdgerouteError:
+                    pass  # the store did not answer: the stream was this key's a moment ago
                 yield _sse(message)
         finally:
             if subscription is not None:
@@ -218,7 +224,8 @@ async def vehicle_stream(websocket: WebSocket, vehicle_id: str) -> None:
         try:
             await hold_vehicle(principal, resources.stores.trips, vehicle_id, settings)
         except ProblemError as exc:  # the id is no longer this key's: no more plans for it here
-            await websocket.close(code=1008, reason=str(exc.detail)[:120])
+            async with send_lock:
+                await websocket.close(code=1008, reason=str(exc.detail)[:120])
 
     subscription = resources.stores.push.subscribe(vehicle_id)
     runtime.stream_opened(vehicle_id)

@@ -108,8 +108,10 @@ class MemoryTripStore:
         if fresh:
             text = owner.to_json()
             self._trips.pop(vehicle_id)
-        self._owners.put(vehicle_id, text, lifetime)
-        return VehicleOwner.from_json(text), fresh
+        held = VehicleOwner.from_json(text)
+        if held.key_id == owner.key_id:  # another key's claim does not keep the id registered
+            self._owners.put(vehicle_id, text, lifetime)
+        return held, fresh
 
     async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
         vehicle_owner_key(vehicle_id)
@@ -147,6 +149,10 @@ class ExpiringTexts:
         expiry = now + lifetime_s
         self._texts[key] = (text, expiry)
         heapq.heappush(self._expiries, (expiry, key))
+        if len(self._expiries) > 2 * len(self._texts) + 64:
+            # Renewals leave stale entries behind; rebuilt from the live ones, the heap stays O(n).
+            self._expiries = [(e, k) for k, (_, e) in self._texts.items()]
+            heapq.heapify(self._expiries)
 
     def get(self, key: str) -> str | None:
         entry = self._texts.get(key)

@@ -187,16 +187,21 @@ return 1
 """
 
 
-# KEYS: the vehicle's owner key, its trip key. ARGV: owner JSON, ttl (s).
-# Returns {1 when this call registered the owner (and deleted the vehicle's trip) else 0, owner JSON}.
-# GETEX needs Redis 6.2 or newer.
+# KEYS: the vehicle's owner key, its trip key. ARGV: owner JSON, ttl (s), the claimant's key id.
+# Returns {1 when this call registered the owner (and deleted the vehicle's trip) else 0, owner JSON};
+# the registration is renewed only for the key that holds it.
 _CLAIM_LUA = """
 local fresh = 0
 if redis.call('SET', KEYS[1], ARGV[1], 'NX', 'EX', ARGV[2]) then
   fresh = 1
   redis.call('DEL', KEYS[2])
 end
-return {fresh, redis.call('GETEX', KEYS[1], 'EX', ARGV[2])}
+local held = redis.call('GET', KEYS[1])
+local ok, owner = pcall(cjson.decode, held)
+if ok and type(owner) == 'table' and owner['key_id'] == ARGV[3] then
+  redis.call('EXPIRE', KEYS[1], ARGV[2])
+end
+return {fresh, held}
 """
 
 
@@ -238,12 +243,13 @@ class RedisTripStore:
         return int(plan_id)
 
     async def retire(self, vehicle_id: str, ttl_s: float) -> None:
+        # EXPIRE ... LT (never lengthen) needs Redis 7.0 or newer.
         await self._backend.call(self._backend.client.expire(self._trip(vehicle_id), ttl_seconds(ttl_s), lt=True))
 
     async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
         # One script: the owner, the deletion of a former owner's trip and the renewal land together.
-        fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=[owner.to_json(), ttl_seconds(ttl_s)]))
+        fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=[owner.to_json(), ttl_seconds(ttl_s), owner.key_id]))
         return VehicleOwner.from_json(text), fresh == 1
 
     async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:

@@ -114,3 +114,10 @@ def test_a_sumo_crash_or_hang_delays_no_request_and_the_bridge_comes_back(
             wait_for_seq_above(seq, 60)  # a new SUMO publishes newer snapshots
         assert bridge.restarts == 2
         assert client.get("/readyz").status_code == 200
+
+
+def test_a_slow_bridge_is_not_taken_for_a_hung_one(tmp_path: Path) -> None:
+    from service.bridge_process import SupervisedBridge
+
+    assert SupervisedBridge(tmp_path, "morning", None, speed=20.0).hang_limit_s == 10.0
+    assert SupervisedBridge(tmp_path, "morning", None, speed=0.05).hang_limit_s == 60.0  # a snapshot every 20 s

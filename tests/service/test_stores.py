@@ -247,6 +247,7 @@ async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(stores: Sto
         trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
     assert await trips.claim("veh-1", ALICE_OWNER, 1) == (ALICE_OWNER, True)
     assert await trips.claim("veh-9", ALICE_OWNER, 2) == (ALICE_OWNER, True)
+    assert await trips.claim("veh-1", OTHER_OWNER, DAY_S) == (ALICE_OWNER, False)  # a rival's try renews nothing
     await elapse(0.6)
     assert await trips.owner("veh-9", 2) == ALICE_OWNER  # a read with a ttl renews the lifetime (2 s from now)
     assert await trips.owner("veh-1", None) == ALICE_OWNER  # a read without one does not
