@@ -220,6 +220,8 @@ def embedded_faults(rate: float) -> dict[str, Any]:
             for name, signum in (("sumo_crash", signal.SIGKILL), ("sumo_hang", signal.SIGSTOP)):
                 # The supervised SUMO child (multiprocessing's spawn), not its resource tracker.
                 sumo = [p for p in _children(service.process.pid) if "spawn_main" in _cmdline(p)]  # type: ignore[union-attr]
+                if not sumo:
+                    raise RuntimeError("no SUMO child process found under the service: the fault cannot be injected")
                 start = time.monotonic()
                 time.sleep(5)
                 for pid in sumo:
@@ -232,10 +234,14 @@ def embedded_faults(rate: float) -> dict[str, Any]:
 
 
 def _children(pid: int) -> list[int]:
-    try:
-        return [int(p) for p in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
+    """Child processes of ``pid``, whichever of its threads started them (the supervisor is a thread)."""
+    children: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            children += [int(p) for p in (task / "children").read_text().split()]
+        except OSError:
+            continue
+    return children
 
 
 def _cmdline(pid: int) -> str:
