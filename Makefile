@@ -39,6 +39,7 @@ bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/training.py
 	$(BIN)/python bench/service.py
 	$(BIN)/python bench/overload.py
+	$(BIN)/python bench/faults.py
 	$(BIN)/python bench/drivers.py
 	$(BIN)/python bench/drivers_sumo.py --hours 8
 	$(BIN)/python bench/drivers_sumo.py --hours 24 --periods morning afternoon evening --out bench/drivers_sumo_allday.json

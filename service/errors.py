@@ -37,7 +37,7 @@ from models.errors import (
     UnreachableError,
 )
 from models.preferences import PreferenceError
-from service.stores.base import BundleConflictError, StoreUnavailableError
+from service.stores.base import BundleConflictError, StoreUnavailableError, UnknownBundleError
 
 log = logging.getLogger("edgeroute.service")
 
@@ -46,6 +46,7 @@ PROBLEM_CONTENT_TYPE = "application/problem+json"
 #: Status of each user-facing error class; the first match in this order wins (subclasses first).
 EDGEROUTE_ERROR_STATUS: tuple[tuple[type[EdgerouteError], int, str], ...] = (
     (BundleConflictError, 409, "conflict"),
+    (UnknownBundleError, 404, "not-found"),
     (StoreUnavailableError, 503, "store-unavailable"),
     (RedisUnavailableError, 503, "store-unavailable"),
     (NoActiveModelError, 503, "no-active-model"),

@@ -144,3 +144,10 @@ def test_openapi_documents_every_route(api: Api) -> None:
     for path in ("/v1/routes", "/v1/drivers/{driver_id}/preferences", "/v1/drivers/{driver_id}/trajectories", "/v1/vehicles/{vehicle_id}/telemetry",
                  "/v1/vehicles/{vehicle_id}/events", "/v1/models", "/v1/models/{bundle_id}/activate", "/v1/network", "/readyz"):  # fmt: skip
         assert path in paths, path
+
+
+def test_an_unknown_bundle_version_is_a_404_problem() -> None:
+    from service.errors import status_of
+    from service.stores.base import UnknownBundleError
+
+    assert status_of(UnknownBundleError("generic", 7)) == (404, "not-found")
