@@ -132,7 +132,7 @@ def main() -> int:
     results = []
     with throwaway_redis() as url:
         # Interleaved, so that both settings meet the same machine load.
-        for limit in (32, 100_000, 32, 100_000):  # 100,000: no limit in effect
+        for limit in (8, 100_000, 8, 100_000):  # the default, and no limit in effect
             result = run(args.scenario, args.bundles, max_in_flight=limit, factor=args.factor, seconds=args.seconds, timeout_s=args.client_timeout_s, bs=bs, redis_url=url)
             print(result, flush=True)
             results.append(result)

@@ -334,7 +334,8 @@ def bench_run(
     publisher = SnapshotPublisher(bus, snapshot)
     publisher.publish_once()
     env = edge_node_env(
-        scenario_dir, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY
+        scenario_dir, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY,
+        EDGEROUTE_MAX_IN_FLIGHT="100000",  # raw capacity: bench/overload.py measures the admission limit
     )
     load_before = load_average()
     service = ServiceProcess(env, workers=workers)

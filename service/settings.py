@@ -133,10 +133,11 @@ class Settings(BaseSettings):
     route's ETA (re-plans for a deviation or a change of behaviour always are)."""
     replan_cooldown_s: float = Field(default=15.0, ge=0, le=3600)
     """Least wall time between two ETA-triggered re-plans of one vehicle (stops re-plan storms in a jam)."""
-    max_in_flight: int = Field(default=32, ge=1, le=100_000)
+    max_in_flight: int = Field(default=8, ge=1, le=100_000)
     """HTTP requests one worker serves at once; more get 503 with Retry-After (event streams and
-    probes are not counted). Routes take a few milliseconds of CPU, so a deeper queue only makes
-    every answer later."""
+    probes are not counted). A worker plans one route at a time on its event loop, so a deeper
+    queue adds no throughput, only waiting: on a slow machine 32 queued routes outlast a client's
+    1 s patience (bench/overload.py)."""
     max_snap_distance_m: float = Field(default=500.0, gt=0, le=100_000)
     """A route's point further than this from every junction is refused (422): not on this network."""
     route_choice: RouteChoice = "model"
