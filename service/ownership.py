@@ -80,7 +80,9 @@ async def use_vehicle(
         if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
             runtime.forget(vehicle_id)
     else:
-        owner = await bounded(trips.owner(vehicle_id, None), timeout_s)
+        # Only the owner's own use keeps the id registered (not an operator's look, not a rival's try).
+        keep = renew and not principal.is_operator
+        owner = await bounded(trips.owner(vehicle_id, ttl_s if keep else None, renew_for=principal.key_id), timeout_s)
         if owner is None:
             if principal.is_operator:
                 return None
@@ -91,9 +93,6 @@ async def use_vehicle(
             f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
             slug="forbidden",
         )
-    if renew and not register and owner.key_id == principal.key_id:
-        # Only the owner's own use keeps the id registered (not an operator's look, not a rival's try).
-        await bounded(trips.owner(vehicle_id, ttl_s), timeout_s)
     return owner
 
 

@@ -25,6 +25,7 @@ import hashlib
 import json
 import math
 import tempfile
+import time
 import uuid
 import xml.etree.ElementTree as ET
 from collections import Counter
@@ -287,8 +288,6 @@ def run_episode(
     work: Path,
 ) -> Episode:
     """Drive one episode and return what happened to every trip of its window."""
-    import time
-
     scale = float(config.levels[level])
     demand = episode_demand(scenario, config, scale, seed, share)
     routed_ids = {t.vehicle_id for t in demand.routed}

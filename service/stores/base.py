@@ -302,8 +302,9 @@ class TripStore(Protocol):
         """
         ...
 
-    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
-        """The vehicle's owner, or None when it has none; with ``ttl_s``, its lifetime renewed."""
+    async def owner(self, vehicle_id: str, ttl_s: float | None, *, renew_for: str | None = None) -> VehicleOwner | None:
+        """The vehicle's owner, or None when it has none; with ``ttl_s``, its lifetime renewed
+        (with ``renew_for``, only when that key id holds it), in the same step."""
         ...
 
     async def release(self, vehicle_id: str) -> bool:

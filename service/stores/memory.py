@@ -113,14 +113,15 @@ class MemoryTripStore:
             self._owners.put(vehicle_id, text, lifetime)
         return held, fresh
 
-    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
+    async def owner(self, vehicle_id: str, ttl_s: float | None, *, renew_for: str | None = None) -> VehicleOwner | None:
         vehicle_owner_key(vehicle_id)
         text = self._owners.get(vehicle_id)
         if text is None:
             return None
-        if ttl_s is not None:
+        held = VehicleOwner.from_json(text)
+        if ttl_s is not None and (renew_for is None or held.key_id == renew_for):
             self._owners.put(vehicle_id, text, ttl_seconds(ttl_s))
-        return VehicleOwner.from_json(text)
+        return held
 
     async def release(self, vehicle_id: str) -> bool:
         vehicle_owner_key(vehicle_id)

@@ -204,6 +204,19 @@ end
 return {fresh, held}
 """
 
+# KEYS: the vehicle's owner key. ARGV: ttl (s), a key id. Returns the owner JSON (or nil), renewed
+# only when that key holds it: one round trip to check and keep an id.
+_OWNER_LUA = """
+local held = redis.call('GET', KEYS[1])
+if held then
+  local ok, owner = pcall(cjson.decode, held)
+  if ok and type(owner) == 'table' and owner['key_id'] == ARGV[2] then
+    redis.call('EXPIRE', KEYS[1], ARGV[1])
+  end
+end
+return held
+"""
+
 
 class RedisTripStore:
     """A key per vehicle for its trip (JSON), its plan-id counter (INCR) and its owner, each with an
@@ -214,6 +227,7 @@ class RedisTripStore:
         self._trip_ttl = ttl_seconds(trip_ttl_s)
         self._put_script = backend.client.register_script(_PUT_TRIP_LUA)
         self._claim_script = backend.client.register_script(_CLAIM_LUA)
+        self._owner_script = backend.client.register_script(_OWNER_LUA)
 
     def _trip(self, vehicle_id: str) -> str:
         return trip_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
@@ -252,10 +266,15 @@ class RedisTripStore:
         fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=[owner.to_json(), ttl_seconds(ttl_s), owner.key_id]))
         return VehicleOwner.from_json(text), fresh == 1
 
-    async def owner(self, vehicle_id: str, ttl_s: float | None) -> VehicleOwner | None:
+    async def owner(self, vehicle_id: str, ttl_s: float | None, *, renew_for: str | None = None) -> VehicleOwner | None:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
         client = self._backend.client
-        text = await self._backend.call(client.get(key) if ttl_s is None else client.getex(key, ex=ttl_seconds(ttl_s)))
+        if ttl_s is None:
+            text = await self._backend.call(client.get(key))
+        elif renew_for is None:
+            text = await self._backend.call(client.getex(key, ex=ttl_seconds(ttl_s)))
+        else:
+            text = await self._backend.call(self._owner_script(keys=[key], args=[ttl_seconds(ttl_s), renew_for]))
         return None if text is None else VehicleOwner.from_json(text)
 
     async def release(self, vehicle_id: str) -> bool:

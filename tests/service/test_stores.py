@@ -846,3 +846,21 @@ async def test_a_redis_without_persistence_is_named_at_start_up(redis_url: str, 
         await durable.close()
     memory = await open_stores(None, namespace=fresh_namespace(), timeout_s=TIMEOUT_S)
     assert await memory.durability_warning() is None
+
+
+async def test_an_owner_read_renews_only_for_the_key_that_holds_the_id(stores: Stores) -> None:
+    if stores.backend == "memory":
+        now = [1_000.0]
+        trips: Any = MemoryTripStore(clock=lambda: now[0])
+
+        async def elapse(seconds: float) -> None:
+            now[0] += seconds
+    else:
+        trips, elapse = stores.trips, asyncio.sleep
+    await trips.claim("veh-5", ALICE_OWNER, 1)
+    await trips.claim("veh-6", ALICE_OWNER, 1)
+    assert await trips.owner("veh-5", DAY_S, renew_for=OTHER_OWNER.key_id) == ALICE_OWNER  # a rival's look
+    assert await trips.owner("veh-6", DAY_S, renew_for=ALICE_OWNER.key_id) == ALICE_OWNER  # the owner's use
+    await elapse(1.3)
+    assert await trips.owner("veh-5", None) is None
+    assert await trips.owner("veh-6", None) == ALICE_OWNER
