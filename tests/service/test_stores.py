@@ -236,15 +236,8 @@ async def test_a_claim_that_registers_an_id_deletes_the_former_owners_trip(store
     assert await trips.claim("veh-2", ALICE_OWNER, DAY_S) == (ALICE_OWNER, True)
 
 
-async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(stores: Stores) -> None:
-    if stores.backend == "memory":
-        now = [1_000.0]
-        trips: Any = MemoryTripStore(clock=lambda: now[0])
-
-        async def elapse(seconds: float) -> None:
-            now[0] += seconds
-    else:
-        trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
+async def test_an_owner_nobody_uses_expires_and_the_id_is_free_again(trips_and_elapse: tuple[Any, Elapse]) -> None:
+    trips, elapse = trips_and_elapse
     assert await trips.claim("veh-1", ALICE_OWNER, 1) == (ALICE_OWNER, True)
     assert await trips.claim("veh-9", ALICE_OWNER, 2) == (ALICE_OWNER, True)
     assert await trips.claim("veh-1", OTHER_OWNER, DAY_S) == (ALICE_OWNER, False)  # a rival's try renews nothing
@@ -278,6 +271,19 @@ async def jobs_and_elapse(stores: Stores) -> tuple[JobStore, Elapse]:
 
         return MemoryJobStore(clock=lambda: now[0]), advance
     return stores.jobs, asyncio.sleep
+
+
+@pytest.fixture
+async def trips_and_elapse(stores: Stores) -> tuple[Any, Elapse]:
+    """This backend's trip store and a way to let time pass for it, as ``jobs_and_elapse``."""
+    if stores.backend == "memory":
+        now = [1_000.0]
+
+        async def advance(seconds: float) -> None:
+            now[0] += seconds
+
+        return MemoryTripStore(clock=lambda: now[0]), advance
+    return stores.trips, asyncio.sleep
 
 
 JOB_ID = "0123456789abcdef0123456789abcdef"
@@ -848,15 +854,8 @@ async def test_a_redis_without_persistence_is_named_at_start_up(redis_url: str, 
     assert await memory.durability_warning() is None
 
 
-async def test_an_owner_read_renews_only_for_the_key_that_holds_the_id(stores: Stores) -> None:
-    if stores.backend == "memory":
-        now = [1_000.0]
-        trips: Any = MemoryTripStore(clock=lambda: now[0])
-
-        async def elapse(seconds: float) -> None:
-            now[0] += seconds
-    else:
-        trips, elapse = stores.trips, asyncio.sleep
+async def test_an_owner_read_renews_only_for_the_key_that_holds_the_id(trips_and_elapse: tuple[Any, Elapse]) -> None:
+    trips, elapse = trips_and_elapse
     await trips.claim("veh-5", ALICE_OWNER, 1)
     await trips.claim("veh-6", ALICE_OWNER, 1)
     assert await trips.owner("veh-5", DAY_S, renew_for=OTHER_OWNER.key_id) == ALICE_OWNER  # a rival's look
