@@ -4,29 +4,33 @@ The DQN chooses among K candidate routes (the paper's action space, K=4), so eve
 return K paths quickly, the fastest among them, and the others must be genuine alternatives
 rather than the fastest path with one block swapped.
 
-**Cost model** (:func:`edge_costs`). Driving edge *e* now costs the snapshot's travel time
-(length / mean speed, averaged by ``models.travel_time``) plus crossing the junction at its end:
-the expected signal wait and the time on the junction's internal lanes (:func:`junction_costs`):
+**Cost model** (:func:`edge_costs`). Driving edge *e* now costs its travel time up to its end
+plus crossing the junction there: the wait at a light, the queue ahead discharging and the time on
+the junction's internal lanes (:func:`junction_costs`):
 
     cost(e) = travel(e) + junction(e)
     travel(e) = min(travel_time(e), length(e) / QUEUE_DISCHARGE_SPEED_MPS)
-    junction(e) = wait(e) + crossing(e)
+                (on a signalised edge also at most free_flow(e) * SIGNALISED_RUN_FACTOR)
+    junction(e) = wait(e) + queue(e) + crossing(e)
     wait(e) = time_to_green(e)  if e is signalised and its light is not green (red or yellow)
             = MAX_SIGNAL_WAIT_S if so, and the light will never turn green (time_to_green +inf)
             = 0                 otherwise
+    queue(e) = QUEUE_HEADWAY_S * vehicles on e / lanes of e, on a signalised edge
     crossing(e) = RoadNetwork.junction_crossing_s[e]   (free-flow seconds on the internal lanes)
 
 The cap on travel(e) matters on queued edges: SUMO reports length / mean speed, which grows
-without bound while the vehicles on an edge stand still at a red light (we saw 10^5 s), although
-the queue will discharge within a signal cycle. ``QUEUE_DISCHARGE_SPEED_MPS`` (1 m/s, a slow
-stop-and-go crawl; a discharging queue's front moves at about 4 m/s) bounds it; the red light
-itself is charged separately by wait(e).
+without bound while the vehicles on an edge stand still at a red light, although the queue will
+discharge within a signal cycle. The light is charged by wait(e) and queue(e) instead.
+
+**A route's time** Ta (:func:`timed_route`) walks the route in time: the wait at each light is
+the one of the green window the vehicle reaches (:func:`wait_for_green`, from the snapshot's
+``time_to_red``, ``green_time`` and ``cycle_time``), not the one it shows now. The searches use
+the static cost above; every candidate's Ta, ``actual_time``, is the walk, and the candidates are
+ranked by it. ``bench/eta.py`` measures both against the trips SUMO drives (docs/eta.md).
 
 This is the paper's Fig. 3 behaviour: a light that will stay red for another 120 s makes a
 detour faster. The junction is charged when the vehicle crosses it at the edge's end, so a path
-does not pay it on its last edge: arriving at the destination crosses no junction. The
-search honours that exactly (see the weights q below), so the fastest candidate's
-``actual_time`` is the true minimum of this model over the routes SUMO allows.
+does not pay it on its last edge: arriving at the destination crosses no junction.
 
 **Ideal time** Ti sums length / speed limit over the path, plus the free-flow crossing of each
 junction it passes, and **actual time** Ta sums the cost above, as the paper's reward needs (Ti has
@@ -92,7 +96,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from models.errors import RouteQueryError, SnapshotFormatError, SnapshotMismatchError, UnreachableError
 from models.network import RoadNetwork
-from models.snapshot import SIGNAL_GREEN, Snapshot
+from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, Snapshot
 
 
 # ---- cost model --------------------------------------------------------------------------------
@@ -131,20 +135,85 @@ def signal_wait(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     return np.where(waiting, to_green, 0.0)
 
 
+def wait_for_green(snapshot: Snapshot, edge: int, after_s: float) -> float:
+    """Seconds a vehicle reaching ``edge``'s stop line ``after_s`` from the snapshot waits for green.
+
+    The light's green window [time_to_red - green_time, time_to_red) repeats every cycle_time
+    (a static program's schedule, as the bridge reads it). A light with no known schedule
+    (cycle_time 0) charges its ``signal_wait`` whenever the vehicle arrives; an unsignalised edge
+    charges nothing.
+    """
+    if snapshot.signal_state[edge] == SIGNAL_NONE:
+        return 0.0
+    cycle = float(snapshot.cycle_time[edge])
+    to_green = float(snapshot.time_to_green[edge])
+    if math.isinf(to_green):
+        return MAX_SIGNAL_WAIT_S
+    if cycle <= 0.0:
+        return to_green if snapshot.signal_state[edge] != SIGNAL_GREEN else 0.0
+    green = float(snapshot.green_time[edge])
+    if green >= cycle:
+        return 0.0
+    start = float(snapshot.time_to_red[edge]) - green
+    if after_s < start:
+        return start - after_s
+    into = (after_s - start) % cycle
+    return 0.0 if into < green else cycle - into
+
+
+def timed_route(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray, travel: np.ndarray) -> tuple[float, float, list[float]]:
+    """(Ta, its waiting part, each edge's share) of a route, walking it in time from the snapshot.
+
+    Each edge takes ``travel[e]``; at its end the vehicle waits for the green it reaches
+    (``wait_for_green``, at the time it gets there) and for the queue ahead to discharge
+    (``queue_discharge``), then crosses the junction. The last edge's junction is not crossed.
+    """
+    crossing = network.junction_crossing_s
+    queue = queue_discharge(network, snapshot)
+    clock = waited = 0.0
+    shares: list[float] = []
+    last = len(edges) - 1
+    for i, e in enumerate(edges.tolist()):
+        share = float(travel[e])
+        if i < last:
+            wait = wait_for_green(snapshot, e, clock + share) + float(queue[e])
+            waited += wait
+            share += wait + float(crossing[e])
+        clock += share
+        shares.append(share)
+    return clock, waited, shares
+
+
 QUEUE_DISCHARGE_SPEED_MPS = 1.0
+SIGNALISED_RUN_FACTOR = 1.2
+"""A signalised edge's run to its stop line takes at most its free-flow time times this: the
+snapshot's travel time there includes standing at red, which the green windows charge instead.
+Fitted with ``bench/eta.py`` on the LuST crop (docs/eta.md)."""
+QUEUE_HEADWAY_S = 2.0
+"""Seconds per vehicle per lane for the queue at a light to discharge (a saturation headway)."""
 IDEAL_TIME_CACHE_SIZE = 1024
 """Destinations whose free-flow distance field ``CandidateGenerator.ideal_time`` keeps (E floats each)."""
 
 
 def edge_travel_times(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """Seconds to drive each edge now, capped for standing queues (module docstring's travel(e))."""
-    return np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
+    """Seconds to drive each edge now up to its end, capped for standing queues and, on signalised
+    edges, for the time stood at red (module docstring's travel(e))."""
+    travel = np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
+    return np.where(network.signalised, np.minimum(travel, network.free_flow_time * SIGNALISED_RUN_FACTOR), travel)
+
+
+def queue_discharge(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
+    """Seconds for the vehicles on each signalised edge to clear its stop line ahead of a newcomer
+    (``QUEUE_HEADWAY_S`` per vehicle per lane); 0 on other edges."""
+    per_lane = snapshot.vehicle_count.astype(np.float64) / np.maximum(network.lanes, 1)
+    return np.where(network.signalised, QUEUE_HEADWAY_S * per_lane, 0.0)
 
 
 def junction_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """Seconds to cross the junction at each edge's end now: the signal wait plus the free-flow
-    time on its internal lanes (module docstring's junction(e)). A route's last edge does not pay it."""
-    return signal_wait(network, snapshot) + network.junction_crossing_s
+    """Seconds to cross the junction at each edge's end now: the signal wait and queue discharge
+    plus the free-flow time on its internal lanes (module docstring's junction(e)). A route's last
+    edge does not pay it."""
+    return signal_wait(network, snapshot) + queue_discharge(network, snapshot) + network.junction_crossing_s
 
 
 def edge_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
@@ -183,8 +252,9 @@ class CandidatePath:
     junctions: np.ndarray  # int32 junction indices, len(edges) + 1
     length_m: float
     ideal_time: float  # Ti: sum of length / speed limit and the junctions' free-flow crossing
-    actual_time: float  # Ta: sum of travel times, signal waits and junction crossings
-    signal_wait: float  # the signal-wait part of actual_time
+    actual_time: float  # Ta: the route walked in time (``timed_route``): travel, waits at lights, crossings
+    signal_wait: float  # the waiting-at-lights part of actual_time (green windows and queues)
+    edge_times: tuple[float, ...] = ()  # each edge's share of actual_time, in driving order
 
     @property
     def source(self) -> int:
@@ -350,8 +420,7 @@ class CandidateGenerator:
             self._offer_via_paths(chosen, query.weight, p0, dist_s, pred_s, pred_s_list, dist_t, pred_t, cost_limit)
         if not chosen.full and self.settings.max_penalty_rounds > 0:
             self._offer_penalty_paths(chosen, query, cost_limit)
-        wait = signal_wait(self.network, snapshot)
-        paths = [self._evaluate(edges, junctions, travel, wait) for edges, junctions in chosen.paths]
+        paths = [self._evaluate(edges, junctions, travel, snapshot) for edges, junctions in chosen.paths]
         paths.sort(key=lambda p: p.actual_time)
         return paths
 
@@ -392,14 +461,13 @@ class CandidateGenerator:
         source, destination = self._check_pair(source, destination)
         check_snapshot(self.network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
-        wait = signal_wait(self.network, snapshot)
         departing, arriving = self._departing(source), self._arriving(destination)
         dist, pred = self._search_forward(self._length_forward, departing)
         arrival = dist[arriving] + self._length[arriving]
         if arrival.size == 0 or not np.isfinite(arrival.min()):
             raise self._unreachable(source, destination)
         edges, junctions = self._edge_path(_walk_to_root(pred.tolist(), int(arriving[int(np.argmin(arrival))])))
-        return self._evaluate(edges, junctions, travel, wait)
+        return self._evaluate(edges, junctions, travel, snapshot)
 
     def path_from_edges(self, edges: Sequence[int], snapshot: Snapshot) -> CandidatePath:
         """Times of a given route (edge indices in driving order) in this snapshot.
@@ -435,9 +503,8 @@ class CandidateGenerator:
             )
         check_snapshot(network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
-        wait = signal_wait(network, snapshot)
         junctions = np.append(network.edge_from[array], network.edge_to[array[-1]])
-        return self._evaluate(array, junctions, travel, wait)
+        return self._evaluate(array, junctions, travel, snapshot)
 
     # ---- search helpers ---------------------------------------------------------------------
 
@@ -590,12 +657,9 @@ class CandidateGenerator:
                     return
             factor[edges] *= growth
 
-    def _evaluate(
-        self, edges: np.ndarray, junctions: np.ndarray, travel: np.ndarray, wait: np.ndarray
-    ) -> CandidatePath:
+    def _evaluate(self, edges: np.ndarray, junctions: np.ndarray, travel: np.ndarray, snapshot: Snapshot) -> CandidatePath:
         net = self.network
-        wait_s = float(wait[edges[:-1]].sum())  # the last edge's junction is not crossed
-        crossing_s = float(net.junction_crossing_s[edges[:-1]].sum())
+        actual_s, wait_s, shares = timed_route(net, snapshot, edges, travel)
         edges = edges.astype(np.int32, copy=True)
         junctions = junctions.astype(np.int32, copy=True)
         edges.setflags(write=False)
@@ -605,8 +669,9 @@ class CandidateGenerator:
             junctions=junctions,
             length_m=float(net.length[edges].sum()),
             ideal_time=free_flow_route_time(net, edges),
-            actual_time=float(travel[edges].sum()) + wait_s + crossing_s,
+            actual_time=actual_s,
             signal_wait=wait_s,
+            edge_times=tuple(shares),
         )
 
 

@@ -35,7 +35,13 @@ ARRAY_FIELDS: dict[str, str] = {
     "future_usage": "<i4",  # vehicles whose remaining route includes the edge
     "signal_state": "<i1",  # SIGNAL_* for the edge's controlled link
     "time_to_green": "<f4",  # s until the edge's link turns green; 0 when green or unsignalised
+    "time_to_red": "<f4",  # s until the link's current (or next) green ends; 0 when unsignalised
+    "green_time": "<f4",  # s, the length of that green; 0 when unsignalised
+    "cycle_time": "<f4",  # s until the light's program repeats; 0 when unsignalised or unknown
 }
+SIGNAL_WINDOW_FIELDS = ("time_to_red", "green_time", "cycle_time")
+"""Optional on the wire and in the constructor (zeros: no schedule known), so that a bridge of an
+earlier version still feeds the planner, which then charges only ``time_to_green``."""
 
 
 @dataclass(eq=False)
@@ -53,9 +59,15 @@ class Snapshot:
     future_usage: np.ndarray
     signal_state: np.ndarray
     time_to_green: np.ndarray
+    time_to_red: np.ndarray | None = None
+    green_time: np.ndarray | None = None
+    cycle_time: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = None
+        for name in SIGNAL_WINDOW_FIELDS:
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(len(self.time_to_green)))
         for name, dtype in ARRAY_FIELDS.items():
             arr = np.ascontiguousarray(getattr(self, name), dtype=np.dtype(dtype).newbyteorder("="))
             if arr.ndim != 1:
@@ -79,14 +91,14 @@ class Snapshot:
         """
         if not math.isfinite(float(self.sim_time)):
             raise SnapshotFormatError(f"snapshot {self.seq} has sim_time {self.sim_time!r}; the bridge must publish finite simulated seconds")
-        for name in ("occupancy", "mean_speed", "travel_time", "vehicle_count", "future_usage", "time_to_green"):
+        for name in ("occupancy", "mean_speed", "travel_time", "vehicle_count", "future_usage", "time_to_green", "time_to_red", "green_time", "cycle_time"):
             values = getattr(self, name)
-            usable = ~np.isnan(values) if name == "time_to_green" else np.isfinite(values)
+            usable = ~np.isnan(values) if name in ("time_to_green", "time_to_red") else np.isfinite(values)
             bad = ~usable | (values < 0)
             if bad.any():
                 first = int(np.flatnonzero(bad)[0])
                 where = f"edge {edge_ids[first]!r}" if edge_ids is not None else f"edge index {first}"
-                if name == "time_to_green":
+                if name in ("time_to_green", "time_to_red"):
                     kind, allowed = "negative or NaN", "seconds that are not negative (+inf for a light that stays red)"
                 else:
                     kind, allowed = "negative or non-finite", "finite values that are not negative"
@@ -169,7 +181,7 @@ class Snapshot:
             if isinstance(exc, SnapshotFormatError):
                 raise
             raise SnapshotFormatError(f"corrupt snapshot header: {exc}") from exc
-        missing = set(ARRAY_FIELDS) - set(arrays)
+        missing = set(ARRAY_FIELDS) - set(arrays) - set(SIGNAL_WINDOW_FIELDS)
         if missing:
             raise SnapshotFormatError(f"snapshot lacks arrays {sorted(missing)}")
         if offset != len(buf):

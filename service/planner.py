@@ -573,11 +573,6 @@ class Planner:
         lonlat = np.round(np.stack([lon, lat], axis=1), 7).tolist()
         return [(a, b) for a, b in lonlat], "lonlat"
 
-    def _edge_times(self, path: CandidatePath, snapshot: Snapshot) -> list[float]:
-        cost = edge_costs(self.network, snapshot)[path.edges]
-        cost[-1] -= float(junction_costs(self.network, snapshot)[path.edges[-1]])  # arriving crosses no junction
-        return [float(c) for c in cost]
-
     def _plan_answer(
         self,
         paths: list[CandidatePath],
@@ -606,7 +601,7 @@ class Planner:
             ideal_time=route.ideal_time,
             best_ideal_time=ideal_time,
             eta=route.actual_time,
-            edge_times=self._edge_times(route, snapshot),
+            edge_times=list(route.edge_times),
             reward=reward.to_dict(),
             model={"id": model.manifest.id, "version": model.manifest.version, "kind": model.kind, "similarity": similarity},
             candidates=[

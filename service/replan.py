@@ -14,9 +14,8 @@ Junction interiors (SUMO's internal edges, ids starting with ``":"``) are betwee
 not off the route, and an unknown position (None) is no evidence of a deviation.
 
 **ETA** (``eta_degraded``): the remaining route is the trip's edges from the vehicle's current
-edge on (``remaining_edges``). Its ETA is the sum of the live edge costs (``models.paths.edge_costs``:
-travel time plus the junction at its end, signal wait and crossing, except on the last edge, which
-crosses no junction, as in ``CandidatePath.actual_time``), and its ideal time the free-flow time of
+edge on (``remaining_edges``). Its ETA is those edges walked in time on the live state (``models.paths.timed_route``,
+as a candidate's ``actual_time``), and its ideal time the free-flow time of
 the same edges and junctions (``models.paths.free_flow_route_time``). It is degraded
 when
 
@@ -53,7 +52,7 @@ import numpy as np
 from models.behaviour import BehaviourEstimator
 from models.errors import RouteQueryError
 from models.network import RoadNetwork
-from models.paths import edge_costs, free_flow_route_time, junction_costs
+from models.paths import check_snapshot, edge_travel_times, free_flow_route_time, timed_route
 from models.preferences import ATTRIBUTES, VOCABULARY, edge_attribute_codes
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
@@ -122,9 +121,8 @@ def planned_remaining_eta(trip: Mapping[str, Any], remaining: Sequence[str]) -> 
 def remaining_eta(remaining: Sequence[str] | Sequence[int], snapshot: Snapshot, network: RoadNetwork) -> tuple[float, float]:
     """(ETA, ideal time) in seconds of the remaining edges in this snapshot (module docstring)."""
     indices = _edge_indices(remaining, network)
-    cost = edge_costs(network, snapshot)
-    last_junction = float(junction_costs(network, snapshot)[indices[-1]])  # arriving crosses no junction
-    eta = float(cost[indices].sum()) - last_junction
+    check_snapshot(network, snapshot)
+    eta = timed_route(network, snapshot, indices, edge_travel_times(network, snapshot))[0]
     ideal = free_flow_route_time(network, indices)
     return eta, ideal
 

@@ -115,9 +115,45 @@ def wait_after_phases(states: Sequence[str], durations: Sequence[float], success
     the phase that follows it. Returns an array (phases, links); ``inf`` where the link never
     turns green. Entry [j, l] is 0 when the phase after j is green for l.
     """
+    return green_schedule(states, durations, successors)[0]
+
+
+def green_schedule(
+    states: Sequence[str], durations: Sequence[float], successors: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A program's green windows, per (phase j, link l), as the snapshot's signal fields need them.
+
+    Returns ``(wait, next_green, green_run, cycle)``: ``wait[j, l]``, seconds from the end of phase j
+    until l is next green (``inf`` if never); ``next_green[j, l]``, how long that green lasts;
+    ``green_run[j, l]``, the length of the green that phase j is part of (0 where j is not green for
+    l); ``cycle[j]``, the seconds until the program is back at phase j. A green that never ends
+    (every phase green) lasts one cycle.
+    """
     green = np.stack([signal_codes(s) == SIGNAL_GREEN for s in states])  # (P, L)
     phases, links = green.shape
+    duration = np.asarray(durations, dtype=np.float64)
+    cycle = np.zeros(phases)
+    for start in range(phases):
+        phase, elapsed = successors[start], duration[start]
+        for _ in range(phases - 1):
+            if phase == start:
+                break
+            elapsed += duration[phase]
+            phase = successors[phase]
+        cycle[start] = elapsed
+
+    def green_from(phase: int, link: int) -> float:
+        """Seconds of green from the start of ``phase`` on, while l stays green."""
+        total, seen = 0.0, 0
+        while green[phase, link] and seen < phases:
+            total += duration[phase]
+            phase, seen = successors[phase], seen + 1
+        return total
+
+    predecessor = {successors[j]: j for j in range(phases)}
     wait = np.full((phases, links), np.inf)
+    next_green = np.zeros((phases, links))
+    green_run = np.zeros((phases, links))
     for start in range(phases):
         elapsed = 0.0
         phase = successors[start]
@@ -125,12 +161,21 @@ def wait_after_phases(states: Sequence[str], durations: Sequence[float], success
         for _ in range(phases):
             newly = pending & green[phase]
             wait[start, newly] = elapsed
+            for link in np.flatnonzero(newly):
+                next_green[start, link] = green_from(phase, int(link))
             pending &= ~newly
             if not pending.any():
                 break
-            elapsed += durations[phase]
+            elapsed += duration[phase]
             phase = successors[phase]
-    return wait
+        for link in np.flatnonzero(green[start]):
+            first, seen = start, 0
+            while predecessor.get(first) is not None and green[predecessor[first], link] and seen < phases:
+                first, seen = predecessor[first], seen + 1
+            green_run[start, link] = green_from(first, int(link))
+    np.minimum(next_green, cycle[:, None], out=next_green)
+    np.minimum(green_run, cycle[:, None], out=green_run)
+    return wait, next_green, green_run, cycle
 
 
 @dataclass
@@ -202,11 +247,11 @@ class _EdgeReader:
 
 
 class _SignalReader:
-    """Signal state and time to green of every signalised edge, vectorised over all lights.
+    """Signal state and green windows of every signalised edge, vectorised over all lights.
 
-    Each program's ``wait_after_phases`` table is flattened into one array; per read, each light
-    contributes only the start of the row for its running (program, phase), so the per-edge
-    work is two fancy-indexing operations however many lights there are.
+    Each program's ``green_schedule`` tables are flattened into one (rows, 4) array; per read, each
+    light contributes only the start of the row for its running (program, phase), so the per-edge
+    work is a few fancy-indexing operations however many lights there are.
     """
 
     def __init__(self, network: RoadNetwork) -> None:
@@ -222,13 +267,7 @@ class _SignalReader:
         self.link_counts = np.array([len(libsumo.trafficlight.getRedYellowGreenState(t)) for t in self.tls_ids], dtype=np.intp)
         self.state_offset = np.concatenate([[0], np.cumsum(self.link_counts)[:-1]]).astype(np.intp)
         self.global_link = self.state_offset[self.tls_of_edge] + self.link_of_edge
-        never = np.full(int(self.link_counts.max(initial=0)), np.inf)
-        self.table_parts: list[np.ndarray] = [never]  # row 0: a light whose program is unknown
-        self.table_size = len(never)
-        self.row_start: dict[tuple[int, str], tuple[int, int]] = {}  # (light, program) -> (offset, phases)
-        for p in range(len(self.tls_ids)):
-            self._add_programs(p)
-        self.table = np.concatenate(self.table_parts)
+        self.refresh_programs()
         for tls in self.tls_ids:
             libsumo.trafficlight.subscribe(tls, SIGNAL_VARIABLES)
 
@@ -242,25 +281,32 @@ class _SignalReader:
                 int(phase.next[0]) if len(phase.next) and 0 <= phase.next[0] < len(phases) else (j + 1) % len(phases)
                 for j, phase in enumerate(phases)
             ]
-            wait = wait_after_phases([ph.state for ph in phases], [float(ph.duration) for ph in phases], successors)
+            wait, next_green, green_run, cycle = green_schedule([ph.state for ph in phases], [float(ph.duration) for ph in phases], successors)
+            rows = np.stack([wait, next_green, green_run, np.broadcast_to(cycle[:, None], wait.shape)], axis=-1).reshape(-1, 4)
             self.row_start[(p, logic.programID)] = (self.table_size, len(phases))
-            self.table_parts.append(wait.ravel())
-            self.table_size += wait.size
+            self.table_parts.append(rows)
+            self.table_size += len(rows)
 
     def refresh_programs(self) -> None:
-        """Re-read all programs (after a program was changed through libsumo)."""
-        self.row_start.clear()
-        self.table_parts = self.table_parts[:1]
-        self.table_size = len(self.table_parts[0])
+        """Re-read all programs (after a load, or after a program was changed through libsumo)."""
+        never = np.zeros((int(self.link_counts.max(initial=0)), 4))
+        never[:, 0] = np.inf  # row 0: a light whose program is unknown never turns green, as far as we know
+        self.table_parts: list[np.ndarray] = [never]
+        self.table_size = len(never)
+        self.row_start: dict[tuple[int, str], tuple[int, int]] = {}  # (light, program) -> (offset, phases)
         for p in range(len(self.tls_ids)):
             self._add_programs(p)
         self.table = np.concatenate(self.table_parts)
 
-    def read(self, now: float) -> tuple[np.ndarray, np.ndarray]:
-        signal_state = np.full(self.num_edges, SIGNAL_NONE, dtype=np.int8)
-        time_to_green = np.zeros(self.num_edges, dtype=np.float64)
+    def read(self, now: float) -> dict[str, np.ndarray]:
+        """The snapshot's signal arrays (``signal_state`` and the green window fields) at ``now``."""
+        e = self.num_edges
+        out = {
+            "signal_state": np.full(e, SIGNAL_NONE, dtype=np.int8),
+            **{name: np.zeros(e, dtype=np.float64) for name in ("time_to_green", "time_to_red", "green_time", "cycle_time")},
+        }
         if not self.tls_ids:
-            return signal_state, time_to_green
+            return out
         results = libsumo.trafficlight.getAllSubscriptionResults()
         state_var, switch_var, phase_var, program_var = SIGNAL_VARIABLES
         rows = [results[tls] for tls in self.tls_ids]
@@ -277,10 +323,17 @@ class _SignalReader:
             phase = int(r[phase_var])
             if start is not None and 0 <= phase < start[1]:
                 row[p] = start[0] + phase * self.link_counts[p]
-        wait = np.maximum(remaining, 0.0)[self.tls_of_edge] + self.table[row[self.tls_of_edge] + self.link_of_edge]
-        signal_state[self.edges] = codes
-        time_to_green[self.edges] = np.where(codes == SIGNAL_GREEN, 0.0, wait)
-        return signal_state, time_to_green
+        wait, next_green, green_run, cycle = self.table[row[self.tls_of_edge] + self.link_of_edge].T
+        left = np.maximum(remaining, 0.0)[self.tls_of_edge]  # rest of the running phase
+        green = codes == SIGNAL_GREEN
+        to_green = left + wait
+        # Green now: the window ends after this phase and the green phases right after it.
+        out["time_to_red"][self.edges] = np.where(green, left + np.where(wait == 0.0, next_green, 0.0), to_green + next_green)
+        out["time_to_green"][self.edges] = np.where(green, 0.0, to_green)
+        out["green_time"][self.edges] = np.where(green, np.maximum(green_run, left), next_green)
+        out["cycle_time"][self.edges] = cycle
+        out["signal_state"][self.edges] = codes
+        return out
 
 
 class _VehicleTally:
@@ -582,7 +635,7 @@ class Simulation:
         now = float(libsumo.simulation.getTime())
         future_usage, occupied = self._read_vehicles()
         edge_values = self._edges.read(occupied)
-        signal_state, time_to_green = self._signals.read(now)
+        signals = self._signals.read(now)
         snapshot = Snapshot(
             seq=self.next_seq,
             sim_time=now,
@@ -593,8 +646,7 @@ class Simulation:
             mean_speed=edge_values[:, 2],
             travel_time=edge_values[:, 3],
             future_usage=future_usage,
-            signal_state=signal_state,
-            time_to_green=time_to_green,
+            **signals,
         )
         self.next_seq += 1
         return snapshot

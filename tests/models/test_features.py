@@ -27,7 +27,7 @@ from models.features import (
     feature_spec,
 )
 from models.network import RoadNetwork
-from models.snapshot import SIGNAL_RED, Snapshot
+from models.snapshot import ARRAY_FIELDS, SIGNAL_RED, Snapshot
 
 NETGENERATE = Path(sys.executable).with_name("netgenerate")
 COL = {name: i for i, name in enumerate(EDGE_FEATURE_NAMES)}
@@ -187,7 +187,7 @@ def test_snapshot_mismatches_are_rejected(grid: RoadNetwork) -> None:
         builder.edge_features(dataclasses.replace(snap, fingerprint="f" * 64))
     with pytest.raises(ValueError, match="occupancy contains NaN"):
         builder.edge_features(dataclasses.replace(snap, occupancy=np.full(grid.num_edges, np.nan)))
-    fields = ("occupancy", "vehicle_count", "mean_speed", "travel_time", "future_usage", "signal_state", "time_to_green")
+    fields = tuple(ARRAY_FIELDS)
     short = dataclasses.replace(snap, **{f: getattr(snap, f)[:3] for f in fields})
     with pytest.raises(ValueError, match="3 edges but the network has"):
         builder.edge_features(short)

@@ -28,7 +28,7 @@ from models.preferences import (
     most_similar,
     preference_similarity,
 )
-from models.snapshot import Snapshot
+from models.snapshot import ARRAY_FIELDS, Snapshot
 
 NETGENERATE = Path(sys.executable).with_name("netgenerate")
 
@@ -117,7 +117,7 @@ def test_edge_attribute_codes(grid: RoadNetwork) -> None:
     np.testing.assert_array_equal(codes[:4, 3], [1, 0, 1, 0])
     np.testing.assert_array_equal(codes[:, 0], net.road_type)
     np.testing.assert_array_equal(codes[:, 2], net.complexity)
-    short = dataclasses.replace(snap, **{f: getattr(snap, f)[:-1] for f in ("occupancy", "vehicle_count", "mean_speed", "travel_time", "future_usage", "signal_state", "time_to_green")})
+    short = dataclasses.replace(snap, **{f: getattr(snap, f)[:-1] for f in ARRAY_FIELDS})
     with pytest.raises(ValueError, match=f"{e - 1} edges but the network has {e}"):
         edge_attribute_codes(net, short)
     # The traffic-free part, for a subset of edges in any order (profiling's traversals).

@@ -10,7 +10,7 @@ import pytest
 
 from models.errors import SnapshotFormatError
 from models.network import RoadNetwork
-from models.snapshot import ARRAY_FIELDS, MAGIC, SIGNAL_GREEN, SIGNAL_NONE, SIGNAL_RED, Snapshot
+from models.snapshot import ARRAY_FIELDS, MAGIC, SIGNAL_GREEN, SIGNAL_NONE, SIGNAL_RED, SIGNAL_WINDOW_FIELDS, Snapshot
 
 
 def make_snapshot(num_edges: int = 5, seq: int = 7) -> Snapshot:
@@ -27,6 +27,9 @@ def make_snapshot(num_edges: int = 5, seq: int = 7) -> Snapshot:
         future_usage=rng.integers(0, 90, num_edges),
         signal_state=rng.choice([SIGNAL_NONE, SIGNAL_RED, SIGNAL_GREEN], num_edges),
         time_to_green=np.where(rng.random(num_edges) < 0.5, 0.0, np.inf),
+        time_to_red=rng.random(num_edges) * 60,
+        green_time=rng.random(num_edges) * 30,
+        cycle_time=np.full(num_edges, 90.0),
     )
 
 
@@ -57,11 +60,24 @@ def test_round_trip_is_exact_at_wire_precision() -> None:
 def test_wire_size_is_header_plus_raw_arrays() -> None:
     snapshot = make_snapshot(num_edges=5700)
     payload = snapshot.to_bytes()
-    per_edge = sum(np.dtype(d).itemsize for d in ARRAY_FIELDS.values())  # 4+4+4+4+4+1+4 = 25 bytes
-    assert per_edge == 25
+    per_edge = sum(np.dtype(d).itemsize for d in ARRAY_FIELDS.values())  # 4+4+4+4+4+1+4 + 3 * 4 = 37 bytes
+    assert per_edge == 37
     header, body = split(payload)
-    assert len(body) == 5700 * 25
+    assert len(body) == 5700 * 37
     assert header["num_edges"] == 5700
+
+
+def test_a_payload_without_green_windows_reads_as_no_schedule() -> None:
+    """An earlier bridge sends no green-window arrays: they read as zeros (no schedule known)."""
+    original = make_snapshot()
+    header, body = split(original.to_bytes())
+    kept = [[name, dtype] for name, dtype in header["arrays"] if name not in SIGNAL_WINDOW_FIELDS]
+    header["arrays"] = kept
+    body = body[: sum(np.dtype(d).itemsize for _, d in kept) * original.num_edges]
+    decoded = Snapshot.from_bytes(join(header, body))
+    for name in SIGNAL_WINDOW_FIELDS:
+        np.testing.assert_array_equal(getattr(decoded, name), np.zeros(original.num_edges), err_msg=name)
+    np.testing.assert_array_equal(decoded.time_to_green, original.time_to_green.astype(np.float32))
 
 
 def test_empty_network_round_trips() -> None:
@@ -104,8 +120,8 @@ def corrupt_variants() -> dict[str, tuple[bytes, str]]:
     }
     unknown = dict(header, arrays=header["arrays"] + [["colour", "<f4"]])
     variants["unknown array"] = (join(unknown, body), "unknown array 'colour'")
-    missing = dict(header, arrays=header["arrays"][:-1])
-    variants["missing array"] = (join(missing, body[: -4 * header["num_edges"]]), "lacks arrays")
+    missing = dict(header, arrays=header["arrays"][1:])  # occupancy, which every snapshot needs
+    variants["missing array"] = (join(missing, body[4 * header["num_edges"] :]), "lacks arrays")
     twice = dict(header, arrays=header["arrays"][:-1] + [header["arrays"][0]])
     variants["array twice"] = (join(twice, body), "twice")
     negative = dict(header, num_edges=-1)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from models.errors import SnapshotFormatError
-from models.snapshot import Snapshot
+from models.snapshot import ARRAY_FIELDS, Snapshot
 from models.travel_time import TravelTimeSmoother
 from tests.models.test_paths import AB, AC, BD, hand_network
 
@@ -128,9 +128,8 @@ def test_bad_arguments_say_what_is_wrong() -> None:
         TravelTimeSmoother(network, prior_vehicles=-1.0)
     other = Snapshot.free_flow(hand_network())
     other = dataclasses.replace(
-        other, **{name: getattr(other, name)[:3] for name in ("occupancy", "vehicle_count", "mean_speed", "travel_time",
-                                                               "future_usage", "signal_state", "time_to_green")}
-    )  # fmt: skip
+        other, **{name: getattr(other, name)[:3] for name in ARRAY_FIELDS}
+    )
     with pytest.raises(ValueError, match="snapshot has 3 edges but the smoother's network has 6"):
         TravelTimeSmoother(network).update(other)
 

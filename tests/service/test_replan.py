@@ -135,13 +135,13 @@ def test_remaining_eta_adds_signal_waits_except_at_the_last_edge(network: RoadNe
 
 def test_eta_margin_boundaries_without_a_planned_eta(network: RoadNetwork) -> None:
     # Ideal of CD + DE is 30 + 40 = 70 s; with margin 0.25 the bound is 87.5 s, and "exceeds" is strict.
-    at_bound = snapshot_with(network, (10.0, 20.0, 37.5, 50.0))
+    at_bound = snapshot_with(network, (10.0, 20.0, 47.5, 40.0))
     assert eta_degraded(["CD", "DE"], at_bound, network, 0.25) is False
-    above = snapshot_with(network, (10.0, 20.0, 37.5, 50.5))
+    above = snapshot_with(network, (10.0, 20.0, 48.0, 40.0))
     assert eta_degraded(["CD", "DE"], above, network, 0.25) is True
     assert eta_degraded(["CD", "DE"], above, network, 0.3) is False  # bound 91 s
     # Margin 0: any delay over free flow counts.
-    assert eta_degraded(["CD", "DE"], snapshot_with(network, (10.0, 20.0, 30.0, 40.5)), network, 0.0) is True
+    assert eta_degraded(["CD", "DE"], snapshot_with(network, (10.0, 20.0, 30.5, 40.0)), network, 0.0) is True
     assert eta_degraded(["CD", "DE"], snapshot_with(network, (10.0, 20.0, 30.0, 40.0)), network, 0.0) is False
 
 
@@ -155,14 +155,14 @@ def test_a_red_light_on_the_remaining_route_can_degrade_the_eta(network: RoadNet
 
 
 def test_planned_eta_holds_back_replans_until_it_got_worse_by_the_margin(network: RoadNetwork) -> None:
-    # CD + DE now take 40 + 60 = 100 s: above the free-flow bound 87.5 s.
-    congested = snapshot_with(network, (10.0, 20.0, 40.0, 60.0))
+    # CD + DE now take 60 + 40 = 100 s: above the free-flow bound 87.5 s.
+    congested = snapshot_with(network, (10.0, 20.0, 60.0, 40.0))
     assert eta_degraded(["CD", "DE"], congested, network, 0.25) is True
     # Planned at 80 s: bound 100 s, not exceeded; planned at 79 s: bound 98.75 s, exceeded.
     assert eta_degraded(["CD", "DE"], congested, network, 0.25, planned_eta=80.0) is False
     assert eta_degraded(["CD", "DE"], congested, network, 0.25, planned_eta=79.0) is True
     # Worse than planned but still within the free-flow margin: no re-plan.
-    mild = snapshot_with(network, (10.0, 20.0, 35.0, 45.0))
+    mild = snapshot_with(network, (10.0, 20.0, 40.0, 40.0))
     assert eta_degraded(["CD", "DE"], mild, network, 0.25, planned_eta=70.0) is False
     # With the trip's own edge times: CD + DE were planned at 30 + 40 = 70 s.
     remaining = remaining_edges(TRIP, "CD")

@@ -62,7 +62,7 @@ def test_episode_routes_real_vehicles_and_rewards_match_formula(scenario: Scenar
             assert 0.0 <= reward <= 1.0 and not truncated
             steps += 1
         assert steps == SMALL.requests_per_episode
-        env.drain(900.0)
+        env.drain(1800.0)  # the slowest candidates may meet a jam
         routed = [r["vehicle_id"] for r in env.log.routed]
         assert len(routed) == SMALL.requests_per_episode
         # Each routed vehicle really drove its route to the end in SUMO.

@@ -16,11 +16,12 @@ import pytest
 
 from models.errors import ScenarioError
 from models.keys import DEFAULT_NAMESPACE
+from models.paths import wait_for_green
 from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, SIGNAL_RED, SIGNAL_YELLOW, Snapshot
 from simulator_bridge.publisher import StatePublisher
 from simulator_bridge.redis_client import connect
 from simulator_bridge.scenario import Scenario
-from simulator_bridge.simulation import Simulation, signal_codes, wait_after_phases
+from simulator_bridge.simulation import Simulation, green_schedule, signal_codes, wait_after_phases
 from simulator_bridge.state_bus import MemoryStateBus, RedisStateBus
 
 pytestmark = pytest.mark.sumo
@@ -159,6 +160,31 @@ def test_time_to_green_matches_when_the_light_turns_green(scenario: Scenario) ->
         assert observed == pytest.approx(predicted, abs=1e-6)
 
 
+def test_green_windows_predict_every_light_for_two_cycles(scenario: Scenario) -> None:
+    """Each signalised edge's window [time_to_red - green_time, time_to_red), repeated every
+    cycle_time, says when its link is green, second by second for two cycles ahead."""
+    with Simulation(scenario, "morning") as sim:
+        sim.step(100)
+        snapshot = sim.read_snapshot()
+        network = scenario.network
+        edges = np.flatnonzero(network.signalised)
+        assert (snapshot.cycle_time[edges] > 0).all() and (snapshot.cycle_time[~network.signalised] == 0).all()
+        horizon = int(2 * snapshot.cycle_time[edges].max())
+        mismatches, checked = [], 0
+        for ahead in range(1, horizon + 1):
+            sim.step(1)
+            for i in edges:
+                state = libsumo.trafficlight.getRedYellowGreenState(network.tls_id[i])
+                green = EXPECTED_SIGNAL[state[network.tls_link_index[i]]] == SIGNAL_GREEN
+                # The state read after the step to T + 1 is the one of the phase running at T.
+                predicted = wait_for_green(snapshot, int(i), ahead - 1 + 0.5) == 0.0
+                checked += 1
+                if green != predicted:
+                    mismatches.append((network.edge_ids[i], ahead))
+        # A link green in two separate phases of one cycle has only its first window described.
+        assert checked > 1000 and len(mismatches) <= 0.02 * checked, mismatches[:10]
+
+
 def test_reload_restarts_the_period_in_the_same_process(scenario: Scenario) -> None:
     with Simulation(scenario, "morning", seed=3) as sim:
         sim.step(60)
@@ -246,6 +272,21 @@ def test_wait_after_phases_worked_by_hand() -> None:
     # A `next` jump: phase 0 goes straight to phase 2, skipping phase 1's 99 s.
     jump = wait_after_phases(["rr", "rr", "rG"], [5, 99, 7], [2, 2, 0])
     assert jump[:, 1].tolist() == [0, 0, 5]
+
+
+def test_green_schedule_worked_by_hand() -> None:
+    # Link 0 green in phases 0-1 (10 + 20 s), link 1 in phase 3 (15 s); cycle 10 + 20 + 3 + 15 = 48 s.
+    wait, next_green, green_run, cycle = green_schedule(["Gr", "Gr", "yr", "rG"], [10, 20, 3, 15], [1, 2, 3, 0])
+    assert cycle.tolist() == [48, 48, 48, 48]
+    # After phase 0 link 0 stays green (wait 0) for phase 1's 20 s; after phase 3 it is green for 30 s.
+    np.testing.assert_array_equal(wait[:, 0], [0, 18, 15, 0])
+    np.testing.assert_array_equal(next_green[:, 0], [20, 30, 30, 30])
+    # Phases 0 and 1 are both part of the same 30 s green; phases 2 and 3 are not green for link 0.
+    np.testing.assert_array_equal(green_run[:, 0], [30, 30, 0, 0])
+    np.testing.assert_array_equal(wait[:, 1], [23, 3, 0, 33])
+    np.testing.assert_array_equal(green_run[:, 1], [0, 0, 0, 15])
+    always = green_schedule(["G", "G"], [5, 5], [1, 0])
+    assert always[1].tolist() == [[10], [10]] and always[2].tolist() == [[10], [10]]
 
 
 # ---- the bridge loop ---------------------------------------------------------------------------
