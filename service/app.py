@@ -90,7 +90,7 @@ class BodyLimitMiddleware:
             if message["type"] == "http.response.start":
                 started = True
                 if resources is not None:
-                    resources.metrics.http_requests.inc(str(message["status"]))
+                    resources.metrics.responded(message["status"])
             await send(message)
 
         for name, value in scope.get("headers", ()):
@@ -125,7 +125,7 @@ class BodyLimitMiddleware:
             # (service.errors' handler for Exception), outside this middleware, so that response
             # never passes counting_send; it sends nothing once a response has started.
             if not started and resources is not None:
-                resources.metrics.http_requests.inc("500")
+                resources.metrics.responded(500)
             raise
 
     @staticmethod

@@ -379,8 +379,8 @@ class VehicleRuntime:
             state.last_eta_replan = time.time()
         message = plan_message(vehicle_id, plan_id, reason.value, route)
         await bounded(resources.stores.push.publish(vehicle_id, message), timeout)
-        resources.metrics.replans.inc(reason.value)
-        resources.metrics.model_selections.inc(f"{plan.model['id']}@{plan.model['version']}")
+        resources.metrics.replanned(reason.value)
+        resources.metrics.model_selected(f"{plan.model['id']}@{plan.model['version']}")
         return message
 
     async def check_eta(self) -> int:

@@ -63,8 +63,12 @@ def run_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     common = {"host": args.host, "port": args.port, "log_level": args.log_level, "proxy_headers": True}
     if args.workers > 1:
-        # Each worker process imports the app factory and reads the settings from the environment.
-        uvicorn.run("service.app:create_app", factory=True, workers=args.workers, **common)
+        from service.metrics import multiprocess_dir
+
+        # Each worker process imports the app factory and reads the settings from the environment,
+        # PROMETHEUS_MULTIPROC_DIR included: every worker's metrics go to files there.
+        with multiprocess_dir():
+            uvicorn.run("service.app:create_app", factory=True, workers=args.workers, **common)
     else:
         from service.app import create_app
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
@@ -9,6 +10,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from service.deps import MetricsDep, Resources, ResourcesDep
 from service.errors import problem_response
+from service.metrics import CONTENT_TYPE
 from service.schemas import NetworkPublic
 
 router = APIRouter(tags=["ops"])
@@ -88,6 +90,8 @@ async def readyz(
     return problem_response(503, "; ".join(reasons), slug="not-ready", instance="/readyz", ready=False, reasons=reasons, **checks)
 
 
-@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics of this worker")
+@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics of this node's workers")
 async def metrics(metrics: MetricsDep) -> PlainTextResponse:
-    return PlainTextResponse(metrics.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+    # In multiprocess mode the body is read from every worker's files: off the event loop.
+    body = await asyncio.to_thread(metrics.render) if metrics.multiproc_dir else metrics.render()
+    return PlainTextResponse(body, media_type=CONTENT_TYPE)

@@ -94,6 +94,6 @@ async def create_route(
         answer["trip"] = await register_trip(trips, vehicles, network, timeout, trip_of, driver_id, destination, plan, "initial", view, answer)
     elif body.vehicle_id is not None:
         answer["trip"] = {"vehicle_id": body.vehicle_id, "plan_id": 0, "registered": False}
-    metrics.model_selections.inc(f"{plan.model['id']}@{plan.model['version']}")
-    metrics.route_latency.observe(time.perf_counter() - started)
+    metrics.model_selected(f"{plan.model['id']}@{plan.model['version']}")
+    metrics.route_answered(time.perf_counter() - started)
     return answer

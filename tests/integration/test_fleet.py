@@ -13,7 +13,6 @@ Helpers here (``serving_env``, ``bundles_for``, ``bridge_tick``) are shared with
 
 from __future__ import annotations
 
-import re
 import uuid
 from datetime import datetime, timezone
 from pathlib import Path
@@ -35,6 +34,7 @@ from simulator_bridge.redis_client import connect
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
 from simulator_bridge.state_bus import RedisStateBus
+from tests.metrics_text import metric_sample
 
 REPO = Path(__file__).resolve().parents[2]
 SHIPPED_BUNDLES = REPO / "bundles" / "default"
@@ -187,4 +187,4 @@ def drive_the_fleet(default_scenario_dir: Path, network: RoadNetwork, bus: Redis
             trip = client.get("/v1/vehicles/car-0/trip", headers={"X-API-Key": DRIVER_KEYS["driver-0"]}).json()
             assert trip["plan_id"] == plan["plan_id"] and trip["reason"] == "deviation" and trip["edges"] == edges
             metrics = client.get("/metrics").text
-        assert re.search(r'^edgeroute_replans_total\{[^}]*reason="deviation"[^}]*\} 1$', metrics, re.M), metrics
+        assert metric_sample(metrics, "edgeroute_replans_total", reason="deviation") == 1

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Iterator
 from typing import Any
 
 from models.snapshot import Snapshot
 from service.deps import get_planner
+from tests.metrics_text import metric_sample
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -27,15 +27,6 @@ from test_api_common import (  # noqa: F401  (fixtures)
     store,
     wrong_turn,
 )
-
-
-def metric_sample(text: str, name: str, **labels: str) -> float:
-    """The value of the one sample of ``name`` with these labels (besides ``worker``) in a /metrics body."""
-    wanted = "".join(f',{k}="{v}"' for k, v in labels.items())
-    pattern = re.compile(rf'^{re.escape(name)}\{{worker="\d+"{re.escape(wanted)}\}} (\S+)$', re.MULTILINE)
-    values = pattern.findall(text)
-    assert len(values) == 1, f"{len(values)} samples of {name}{labels} in:\n{text}"
-    return float(values[0])
 
 
 def test_missing_key_is_401_and_wrong_role_is_403(api: Api) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 
 from models.snapshot import Snapshot
 from service.deps import get_profiles, get_trips
+from tests.metrics_text import metric_sample
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -102,7 +103,8 @@ def test_model_selection_by_driver_preference(api: Api, bundles: Any) -> None:
     assert unknown["model"]["id"] == "generic"
     assert_problem(api.client.post("/v1/routes", json=route_body(api, driver_id="bob"), headers=ALICE), 403)
     metrics = api.client.get("/metrics").text
-    assert 'model="dpm-a@1"' in metrics and 'model="generic@1"' in metrics
+    assert metric_sample(metrics, "edgeroute_model_selections_total", model="dpm-a@1") == 1
+    assert metric_sample(metrics, "edgeroute_model_selections_total", model="generic@1") == 2
 
 
 def test_free_flow_without_live_state_is_stale_and_congestion_changes_the_eta(api_factory: Any) -> None:
@@ -237,7 +239,7 @@ def test_requests_over_the_in_flight_limit_get_a_quick_503_and_probes_still_answ
     assert held and held[0].status_code == 200, held
     after = api.client.post("/v1/routes", json=route_body(api), headers=UNBOUND)
     assert after.status_code == 200  # the slot is free again
-    assert 'status="503"' in api.client.get("/metrics").text
+    assert metric_sample(api.client.get("/metrics").text, "edgeroute_http_requests_total", status="503") == 1
 
 
 def test_a_route_whose_client_has_gone_is_not_planned(api: Api) -> None:

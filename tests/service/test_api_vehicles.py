@@ -18,6 +18,7 @@ from models.snapshot import Snapshot
 from service import replan
 from service.app import create_app
 from service.jobs import store_derived
+from tests.metrics_text import metric_sample, metric_samples
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -58,7 +59,7 @@ def test_telemetry_on_route_does_nothing_and_off_route_replans_with_deviation(ap
     # Back on the new route: no further re-plan.
     again = api.client.post("/v1/vehicles/car-7/telemetry", json={"edge": wrong, "speed": 9.0, "timestamp": 3.0}, headers=UNBOUND).json()
     assert again["on_route"] is True and again["replanned"] is False
-    assert 'edgeroute_replans_total{worker=' in api.client.get("/metrics").text
+    assert metric_sample(api.client.get("/metrics").text, "edgeroute_replans_total", reason="deviation") == 1
 
 
 def test_telemetry_by_position_is_located_on_the_route(api: Api) -> None:
@@ -149,7 +150,7 @@ def test_a_replan_superseded_by_a_newer_plan_is_neither_stored_nor_pushed(api: A
     assert body["on_route"] is False and body["replanned"] is False and body["plan"] is None
     assert pushed == []
     assert api.client.get("/v1/vehicles/car-race/trip", headers=UNBOUND).json()["plan_id"] == 99
-    assert 'reason="deviation"' not in api.client.get("/metrics").text
+    assert metric_samples(api.client.get("/metrics").text, "edgeroute_replans_total", reason="deviation") == {}
 
 
 def test_websocket_carries_telemetry_up_and_the_deviation_plan_down(api: Api) -> None:
@@ -430,7 +431,7 @@ def test_behaviour_trigger_fires_once_when_driving_turns_aggressive_where_the_pr
         assert plans[0]["reason"] == "behaviour" and plans[0]["plan_id"] == plan_id + 2
     trip = api.client.get("/v1/vehicles/car-agg/trip", headers=ALICE).json()
     assert trip["plan_id"] == plan_id + 2 and trip["reason"] == "behaviour"
-    assert 'reason="behaviour"} 2' in api.client.get("/metrics").text
+    assert metric_sample(api.client.get("/metrics").text, "edgeroute_replans_total", reason="behaviour") == 2
 
 
 def test_calm_telemetry_never_triggers_a_behaviour_replan(api: Api) -> None:
