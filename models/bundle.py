@@ -28,7 +28,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from models.atomic_write import write_atomic
-from models.errors import EdgerouteError
+from models.errors import BundleError
 
 if TYPE_CHECKING:
     from models.preferences import PreferenceVector
@@ -39,10 +39,6 @@ MANIFEST_NAME = "manifest.json"
 WEIGHTS_NAME = "weights.safetensors"
 MAX_MANIFEST_BYTES = 256 * 1024
 MAX_WEIGHTS_BYTES = 64 * 1024 * 1024
-
-
-class BundleError(EdgerouteError, ValueError):
-    """A bundle that cannot be used; the message names the failed check."""
 
 
 class _Strict(BaseModel):
@@ -93,7 +89,8 @@ class BundleManifest(_Strict):
 
     def preference_vector(self) -> PreferenceVector | None:
         """The attribute vector h_v with its priorities (None for a bundle without one)."""
-        from models.preferences import PreferenceError, PreferenceVector
+        from models.errors import PreferenceError
+        from models.preferences import PreferenceVector
 
         if self.attribute_vector is None and not self.priorities:
             return None

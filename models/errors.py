@@ -56,3 +56,11 @@ class TrajectoryError(EdgerouteError, ValueError):
 class NoActiveModelError(EdgerouteError):
     """No model bundle is active that could answer the request: activate a generic bundle
     (POST /v1/models/{id}/activate) or ship one under the bundles directory."""
+
+
+class BundleError(EdgerouteError, ValueError):
+    """A bundle that cannot be used; the message names the failed check."""
+
+
+class PreferenceError(EdgerouteError, ValueError):
+    """A preference vector with an unknown attribute, value, or priority."""

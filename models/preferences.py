@@ -40,13 +40,9 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from models.errors import EdgerouteError
+from models.errors import PreferenceError
 from models.network import RoadNetwork
 from models.snapshot import Snapshot
-
-
-class PreferenceError(EdgerouteError, ValueError):
-    """A preference vector with an unknown attribute, value, or priority."""
 
 
 ATTRIBUTES: tuple[str, ...] = ("road_type", "lanes", "complexity", "traffic")

@@ -31,7 +31,7 @@ from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from service.bridge_process import SupervisedBridge
 from service.deps import KeyRing, Resources
-from service.errors import ProblemError, install_error_handlers, problem_response
+from service.errors import BodyTooLargeError, BundleConflictError, install_error_handlers, problem_response
 from service.jobs import JobRunner
 from service.live_state import BusFollower, LiveState
 from service.metrics import Metrics
@@ -40,7 +40,7 @@ from service.registry_watcher import RegistryWatcher
 from service.routers import drivers, models as models_router, ops, routes, vehicles
 from service.settings import Settings, load_settings
 from service.vehicles import VehicleRuntime
-from service.stores.base import BundleConflictError, BundleRecord
+from service.stores.base import BundleRecord
 
 log = logging.getLogger("edgeroute.service")
 
@@ -50,13 +50,6 @@ _UPLOAD_PATHS = re.compile(r"^/v1/(models|drivers/[^/]+/trajectories)/?$")
 
 
 # ---- body limits --------------------------------------------------------------------------------
-
-
-class BodyTooLargeError(ProblemError):
-    """A request body over its limit (raised while it streams in)."""
-
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"the request body is over this endpoint's limit of {limit} bytes", slug="too-large", limit_bytes=limit)
 
 
 class BodyLimitMiddleware:

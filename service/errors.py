@@ -10,6 +10,9 @@ Handlers registered by ``install_error_handlers``:
 * ``RequestValidationError`` becomes 422 listing each field's problem (without echoing the input);
 * ``EdgerouteError`` subclasses map by ``EDGEROUTE_ERROR_STATUS`` to 400/404/409/422/503;
 * anything else is a bug: the traceback goes to the log, the client gets a generic 500.
+
+The service's own errors are defined here, beside that table; those of ``models`` and
+``simulator_bridge`` live in their ``errors`` modules.
 """
 
 from __future__ import annotations
@@ -24,26 +27,67 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from models.bundle import BundleError
 from models.errors import (
+    BundleError,
     EdgerouteError,
     NetworkError,
     NoActiveModelError,
+    PreferenceError,
     RedisUnavailableError,
     RouteQueryError,
+    ScenarioError,
+    SnapshotFormatError,
     SnapshotMismatchError,
     TrajectoryError,
     UnknownJunctionError,
     UnreachableError,
 )
-from models.preferences import PreferenceError
-from service.stores.base import BundleConflictError, StoreUnavailableError, UnknownBundleError
+from simulator_bridge.errors import EvaluationError, FleetError, SyntheticDriverError, TrainConfigError
 
 log = logging.getLogger("edgeroute.service")
 
 PROBLEM_CONTENT_TYPE = "application/problem+json"
 
-#: Status of each user-facing error class; the first match in this order wins (subclasses first).
+# ---- the service's own errors ----------------------------------------------------------------
+
+
+class StoreUnavailableError(EdgerouteError):
+    """The store's backend did not answer in time."""
+
+
+class UnknownBundleError(EdgerouteError, KeyError):
+    """An id@version that is not in the registry (activating it is impossible)."""
+
+    def __init__(self, bundle_id: str, version: int) -> None:
+        super().__init__(bundle_id, version)
+        self.bundle_id = bundle_id
+        self.version = version
+
+    def __str__(self) -> str:
+        return f"no bundle {self.bundle_id}@{self.version} in the registry; upload it first (POST /v1/models)"
+
+
+class SubscriptionDroppedError(EdgerouteError):
+    """A push subscriber fell so far behind that its queue filled up; it was dropped.
+
+    Raised by the subscription's iterator. The connection should be closed; the client
+    reconnects and gets new plans from then on (plan ids tell it what it missed).
+    """
+
+
+class BundleConflictError(EdgerouteError):
+    """An id@version that is already in the registry."""
+
+
+class SettingsError(EdgerouteError, ValueError):
+    """A service setting (environment variable) that cannot be used."""
+
+
+# ---- their HTTP statuses ------------------------------------------------------------------------
+
+#: Status and problem slug of every user-facing error class, of models, simulator_bridge and the
+#: service; the first match in this order wins (subclasses first). Errors that a request cannot
+#: cause (settings, scenario builds, the simulator's commands) keep the default, 400 "bad-request".
 EDGEROUTE_ERROR_STATUS: tuple[tuple[type[EdgerouteError], int, str], ...] = (
     (BundleConflictError, 409, "conflict"),
     (UnknownBundleError, 404, "not-found"),
@@ -58,6 +102,14 @@ EDGEROUTE_ERROR_STATUS: tuple[tuple[type[EdgerouteError], int, str], ...] = (
     (TrajectoryError, 422, "bad-trajectory"),
     (PreferenceError, 422, "bad-preference"),
     (NetworkError, 422, "bad-network"),
+    (SubscriptionDroppedError, 400, "bad-request"),
+    (SnapshotFormatError, 400, "bad-request"),
+    (ScenarioError, 400, "bad-request"),
+    (SettingsError, 400, "bad-request"),
+    (EvaluationError, 400, "bad-request"),
+    (TrainConfigError, 400, "bad-request"),
+    (SyntheticDriverError, 400, "bad-request"),
+    (FleetError, 400, "bad-request"),
 )
 
 
@@ -76,6 +128,13 @@ class ProblemError(StarletteHTTPException):
         super().__init__(status_code=status_code, detail=detail, headers=dict(headers) if headers else None)
         self.slug = slug
         self.extensions = extensions
+
+
+class BodyTooLargeError(ProblemError):
+    """A request body over its limit (raised while it streams in)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, f"the request body is over this endpoint's limit of {limit} bytes", slug="too-large", limit_bytes=limit)
 
 
 def _slug_for(status: int) -> str:
@@ -251,9 +310,15 @@ def install_error_handlers(app: FastAPI) -> None:
 
 
 __all__ = [
+    "BodyTooLargeError",
+    "BundleConflictError",
     "EDGEROUTE_ERROR_STATUS",
     "PROBLEM_CONTENT_TYPE",
     "ProblemError",
+    "SettingsError",
+    "StoreUnavailableError",
+    "SubscriptionDroppedError",
+    "UnknownBundleError",
     "install_error_handlers",
     "problem_body",
     "problem_response",

@@ -21,7 +21,8 @@ import logging
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
-from models.bundle import BundleError, LoadedBundle, load_bundle_bytes
+from models.bundle import LoadedBundle, load_bundle_bytes
+from models.errors import BundleError
 from models.errors import EdgerouteError
 from models.features import feature_spec
 from models.network import RoadNetwork

@@ -26,7 +26,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from models.errors import EdgerouteError
+from service.errors import SettingsError
 
 #: A key shorter than this is guessable; the service refuses to start with one.
 MIN_KEY_LENGTH = 16
@@ -45,10 +45,6 @@ re-planned. Each new route costs the driver some attention, so only a clear slow
 
 #: What a state namespace may be: models.keys refuses ':' and whitespace, this keeps it to plain names.
 STATE_NAMESPACE_PATTERN = r"^[A-Za-z0-9_.-]{1,64}$"
-
-
-class SettingsError(EdgerouteError, ValueError):
-    """A service setting (environment variable) that cannot be used."""
 
 
 def load_settings() -> "Settings":
@@ -202,7 +198,6 @@ class Settings(BaseSettings):
     @property
     def keys_configured(self) -> bool:
         return bool(self.vehicle_api_keys or self.operator_api_keys)
-
 
 
 NAMESPACE_RULE = "1 to 64 letters, digits, '_', '.' or '-'"

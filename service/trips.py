@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 from models.errors import EdgerouteError
 from models.network import RoadNetwork
-from models.preferences import PreferenceError, PreferenceVector
+from models.errors import PreferenceError
+from models.preferences import PreferenceVector
 from models.profiling import DriverProfile
 from service.errors import ProblemError
 from service.live_state import StateView

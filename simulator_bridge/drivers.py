@@ -59,10 +59,10 @@ import libsumo
 import numpy as np
 
 from models.atomic_write import write_atomic
-from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector
 from models.trajectory import TrajectoryRecords, write_trajectories
+from simulator_bridge.errors import SyntheticDriverError
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
 
@@ -71,10 +71,6 @@ TRUTH_SUFFIX = ".truth.json"
 TRUTH_FORMAT = 1
 CALM = "calm"
 AGGRESSIVE = "aggressive"
-
-
-class SyntheticDriverError(EdgerouteError, ValueError):
-    """Synthetic-driver settings that cannot be simulated (no drivers, no hours, unknown period)."""
 
 
 @dataclass(frozen=True)

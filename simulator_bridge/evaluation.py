@@ -45,7 +45,7 @@ import torch
 
 from models.atomic_write import write_atomic
 from models.bundle import LoadedBundle
-from models.errors import EdgerouteError, UnreachableError
+from models.errors import UnreachableError
 from models.features import FeatureBuilder, candidate_features, candidate_masks
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
@@ -61,6 +61,7 @@ from models.rewards import (
     time_reward,
 )
 from models.snapshot import SIGNAL_RED, Snapshot
+from simulator_bridge.errors import EvaluationError
 from simulator_bridge.figures import save_figure
 from simulator_bridge.route_env import EnvConfig, RouteEnv, RouteRequest
 from simulator_bridge.scenario import Scenario
@@ -71,10 +72,6 @@ if TYPE_CHECKING:
 
 EVAL_SEED_BASE = 5_000  # disjoint from training (episode seeds) and training-time evaluation seeds
 DRAIN_LIMIT_S = 1_800.0
-
-
-class EvaluationError(EdgerouteError, ValueError):
-    """The evaluation was asked for something it cannot measure (duplicate bundle ids, no seeds, ...)."""
 
 
 @dataclass

@@ -46,6 +46,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from models.errors import EdgerouteError
 from simulator_bridge.drivers import lateral_acceleration, time_headway
+from simulator_bridge.errors import FleetError
 from simulator_bridge.simulation import Simulation
 from simulator_bridge.state_bus import StateBus
 
@@ -57,10 +58,6 @@ HEADWAY_LOOKAHEAD_M = 100.0
 #: The telemetry schema's bounds on lateral acceleration (m/s²) and time headway (s).
 LATERAL_LIMIT_MPS2 = 50.0
 HEADWAY_LIMIT_S = 1e4
-
-
-class FleetError(EdgerouteError):
-    """The service answered a fleet vehicle with something it cannot drive, or not in time."""
 
 
 @dataclass(frozen=True)

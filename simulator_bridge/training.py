@@ -23,21 +23,17 @@ import torch
 from models.atomic_write import write_atomic
 from models.bundle import BundleManifest, LoadedBundle, TrainingSummary, save_bundle, utc_now
 from models.dqn import DQNAgent, DQNConfig, ReplayBuffer
-from models.errors import EdgerouteError
 from models.features import EDGE_FEATURES, NODE_FEATURES, feature_spec
 from models.preferences import DPM_V1, DPM_V2, PreferenceVector
 from models.qnet import QNetConfig
 from models.rewards import RewardWeights
+from simulator_bridge.errors import TrainConfigError
 from simulator_bridge.figures import save_figure
 from simulator_bridge.route_env import EnvConfig, RouteEnv
 from simulator_bridge.scenario import Scenario
 
 PREFERENCE_MODELS: dict[str, PreferenceVector] = {"dpm-v1": DPM_V1, "dpm-v2": DPM_V2}
 EVAL_SEED_BASE = 1_000_000  # evaluation episodes use seeds no training episode uses
-
-
-class TrainConfigError(EdgerouteError, ValueError):
-    """A ``TrainConfig`` field out of range (the CLI prints it as one line)."""
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,8 @@ def _realtime_factor(text: str) -> float:
 
 
 def _namespace(text: str) -> str:
-    from service.settings import NAMESPACE_RULE, SettingsError, check_state_namespace
+    from service.errors import SettingsError
+    from service.settings import NAMESPACE_RULE, check_state_namespace
 
     # The service's own rule, so that the bridge cannot publish under a name it would refuse to follow.
     try:

@@ -40,7 +40,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from simulator_bridge.drivers import SyntheticDriverError, simulate_drivers, write_history
+    from simulator_bridge.drivers import simulate_drivers, write_history
+    from simulator_bridge.errors import SyntheticDriverError
     from simulator_bridge.scenario import Scenario
 
     if args.drivers < 1:

@@ -52,7 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.settings import SettingsError, load_settings
+    from service.errors import SettingsError
+    from service.settings import load_settings
 
     settings = load_settings()  # fail here, with one line, rather than in every worker
     if args.workers > 1 and settings.embedded:

@@ -25,7 +25,8 @@ from service.deps import OperatorAuth, PushDep, SettingsDep, TripsDep, VehicleAu
 from service.errors import ProblemError, problem_body, status_of
 from service.ownership import hold_vehicle, use_vehicle
 from service.schemas import ID_PATTERN, TelemetryCreate, TelemetryPublic
-from service.stores.base import SubscriptionDroppedError, bounded
+from service.errors import SubscriptionDroppedError
+from service.stores.base import bounded
 from service.vehicles import VehicleRuntime, read_trip
 
 log = logging.getLogger("edgeroute.service.vehicles")

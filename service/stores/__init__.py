@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from models.keys import profiles_key
-from service.stores.base import BundleRegistry, JobStore, ProfileStore, PushHub, StoreUnavailableError, TripStore
+from service.errors import StoreUnavailableError
+from service.stores.base import BundleRegistry, JobStore, ProfileStore, PushHub, TripStore
 from service.stores.memory import (
     DEFAULT_PUSH_QUEUE_SIZE,
     MemoryBundleRegistry,

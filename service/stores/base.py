@@ -25,35 +25,11 @@ from collections.abc import AsyncIterator, Awaitable
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
-from models.errors import EdgerouteError
 from models.keys import job_key
+from service.errors import StoreUnavailableError
 
 
 T = TypeVar("T")
-
-
-class StoreUnavailableError(EdgerouteError):
-    """The store's backend did not answer in time."""
-
-
-class UnknownBundleError(EdgerouteError, KeyError):
-    """An id@version that is not in the registry (activating it is impossible)."""
-
-    def __init__(self, bundle_id: str, version: int) -> None:
-        super().__init__(bundle_id, version)
-        self.bundle_id = bundle_id
-        self.version = version
-
-    def __str__(self) -> str:
-        return f"no bundle {self.bundle_id}@{self.version} in the registry; upload it first (POST /v1/models)"
-
-
-class SubscriptionDroppedError(EdgerouteError):
-    """A push subscriber fell so far behind that its queue filled up; it was dropped.
-
-    Raised by the subscription's iterator. The connection should be closed; the client
-    reconnects and gets new plans from then on (plan ids tell it what it missed).
-    """
 
 
 async def bounded(awaitable: Awaitable[T], timeout_s: float) -> T:
@@ -371,5 +347,3 @@ class PushSubscription(Protocol):
     async def __aexit__(self, *exc: object) -> None: ...
 
 
-class BundleConflictError(EdgerouteError):
-    """An id@version that is already in the registry."""

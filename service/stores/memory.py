@@ -20,11 +20,9 @@ from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from models.keys import vehicle_owner_key
+from service.errors import BundleConflictError, SubscriptionDroppedError, UnknownBundleError
 from service.stores.base import (
-    BundleConflictError,
     BundleRecord,
-    SubscriptionDroppedError,
-    UnknownBundleError,
     VehicleOwner,
     check_id,
     check_job_id,

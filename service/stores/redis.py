@@ -57,11 +57,9 @@ from models.keys import (
     vehicle_owner_key,
 )
 from service.cancellation import raise_if_cancelling
+from service.errors import BundleConflictError, StoreUnavailableError, UnknownBundleError
 from service.stores.base import (
-    BundleConflictError,
     BundleRecord,
-    StoreUnavailableError,
-    UnknownBundleError,
     VehicleOwner,
     check_id,
     encode_json,

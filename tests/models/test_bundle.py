@@ -20,7 +20,6 @@ import models.bundle as bundle_module
 from models.bundle import (
     MANIFEST_NAME,
     WEIGHTS_NAME,
-    BundleError,
     BundleManifest,
     TrainingSummary,
     expected_tensors,
@@ -28,7 +27,7 @@ from models.bundle import (
     load_bundle_bytes,
     save_bundle,
 )
-from models.errors import EdgerouteError
+from models.errors import BundleError, EdgerouteError
 from models.features import FEATURE_SPEC_VERSION, feature_spec
 from models.qnet import QNetConfig, RouteQNetwork
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from models.errors import EdgerouteError
+from models.errors import EdgerouteError, PreferenceError
 from models.network import RoadNetwork
 from models.preferences import (
     ATTRIBUTES,
@@ -19,7 +19,6 @@ from models.preferences import (
     DPM_V2,
     ENCODED_SIZE,
     TRAFFIC_HIGH_OCCUPANCY,
-    PreferenceError,
     PreferenceVector,
     cosine_similarity,
     edge_attribute_codes,

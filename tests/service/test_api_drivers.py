@@ -182,7 +182,7 @@ def test_the_job_ttl_setting_is_bounded(clean_env: Any) -> None:
 def test_a_job_that_cannot_be_recorded_leaves_no_upload_behind(api: Api, monkeypatch: Any, tmp_path: Any) -> None:
     import tempfile
 
-    from service.stores.base import StoreUnavailableError
+    from service.errors import StoreUnavailableError
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where the upload is spooled
     jobs = api.resources.stores.jobs

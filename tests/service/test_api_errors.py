@@ -138,7 +138,25 @@ def test_openapi_documents_every_route(api: Api) -> None:
 
 
 def test_an_unknown_bundle_version_is_a_404_problem() -> None:
-    from service.errors import status_of
-    from service.stores.base import UnknownBundleError
+    from service.errors import UnknownBundleError, status_of
 
     assert status_of(UnknownBundleError("generic", 7)) == (404, "not-found")
+
+
+def test_every_error_of_the_three_error_modules_has_its_status_in_the_one_table() -> None:
+    import inspect
+
+    import models.errors
+    import service.errors
+    import simulator_bridge.errors
+    from models.errors import EdgerouteError
+
+    listed = [cls for cls, _, _ in service.errors.EDGEROUTE_ERROR_STATUS]
+    defined = [
+        cls
+        for module in (models.errors, simulator_bridge.errors, service.errors)
+        for _, cls in inspect.getmembers(module, inspect.isclass)
+        if issubclass(cls, EdgerouteError) and cls is not EdgerouteError and cls.__module__ == module.__name__
+    ]
+    assert len(defined) >= 20 and len(listed) == len(set(listed))
+    assert sorted(c.__name__ for c in defined) == sorted(c.__name__ for c in listed)

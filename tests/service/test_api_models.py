@@ -134,7 +134,7 @@ def test_an_upload_whose_activation_fails_is_not_kept(api: Api, bundles: Any, tm
 
 
 def test_an_upload_activated_in_the_registry_is_kept_when_only_the_refresh_fails(api: Api, bundles: Any) -> None:
-    from service.stores.base import StoreUnavailableError
+    from service.errors import StoreUnavailableError
 
     async def refresh_fails() -> None:
         raise StoreUnavailableError("redis went away after the swap")

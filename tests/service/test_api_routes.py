@@ -164,7 +164,7 @@ def test_no_active_model_is_503_and_not_ready(api_factory: Any, tmp_path: Any) -
 
 
 def test_store_outage_still_answers_with_the_generic_model(api: Api) -> None:
-    from service.stores.base import StoreUnavailableError
+    from service.errors import StoreUnavailableError
 
     async def down(*args: Any, **kwargs: Any) -> None:
         raise StoreUnavailableError("redis is down")

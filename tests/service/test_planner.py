@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from models.bundle import BundleError, BundleManifest, LoadedBundle, TrainingSummary, load_bundle_bytes, save_bundle, utc_now
-from models.errors import NoActiveModelError, RouteQueryError, SnapshotMismatchError, UnreachableError
+from models.bundle import BundleManifest, LoadedBundle, TrainingSummary, load_bundle_bytes, save_bundle, utc_now
+from models.errors import BundleError, NoActiveModelError, RouteQueryError, SnapshotMismatchError, UnreachableError
 from models.features import candidate_features, candidate_masks, feature_spec
 from models.network import JUNCTION_SIMPLE, ROAD_STRAIGHT, RoadNetwork
 from models.paths import edge_costs

@@ -17,16 +17,8 @@ import pytest
 
 from models.keys import job_key, profiles_key, push_channel, push_channel_pattern, vehicle_of_push_channel
 from service.stores import Stores, open_stores
-from service.stores.base import (
-    BundleConflictError,
-    BundleRecord,
-    BundleRegistry,
-    JobStore,
-    StoreUnavailableError,
-    SubscriptionDroppedError,
-    UnknownBundleError,
-    VehicleOwner,
-)
+from service.errors import BundleConflictError, StoreUnavailableError, SubscriptionDroppedError, UnknownBundleError
+from service.stores.base import BundleRecord, BundleRegistry, JobStore, VehicleOwner
 from service.stores.memory import MemoryJobStore, MemoryTripStore
 from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port

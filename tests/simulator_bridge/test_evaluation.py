@@ -15,8 +15,8 @@ import pytest
 
 from models.bundle import LoadedBundle, load_bundle
 from models.preferences import DPM_V1
+from simulator_bridge.errors import EvaluationError
 from simulator_bridge.evaluation import (
-    EvaluationError,
     RequestRecord,
     _write_json,
     _write_records,

@@ -17,7 +17,8 @@ from models.qnet import QNetConfig
 from models.rewards import RewardWeights
 from simulator_bridge.route_env import EnvConfig, RouteEnv
 from simulator_bridge.scenario import Scenario
-from simulator_bridge.training import EVAL_SEED_BASE, TrainConfig, TrainConfigError, run_episode, train
+from simulator_bridge.errors import TrainConfigError
+from simulator_bridge.training import EVAL_SEED_BASE, TrainConfig, run_episode, train
 
 
 @pytest.mark.parametrize(
