@@ -14,7 +14,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[test]'
 	@touch $(STAMP)
 
-$(DEFAULT_SCENARIO)/scenario.json: $(STAMP) simulator_bridge/scenario.py simulator_bridge/demand.py simulator_bridge/data/demand_profile.json models/network.py
+$(DEFAULT_SCENARIO)/scenario.json: $(STAMP) simulator_bridge/scenario.py simulator_bridge/synthetic_city.py simulator_bridge/demand.py \
+    simulator_bridge/calibration.py simulator_bridge/data/demand_profile.json models/network.py
 	$(BIN)/edgeroute scenario build --default --out $(DEFAULT_SCENARIO)
 
 scenario: $(DEFAULT_SCENARIO)/scenario.json

@@ -27,7 +27,9 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 from models.snapshot import Snapshot  # noqa: E402
-from simulator_bridge.scenario import Scenario, build_default_scenario, build_osm_scenario  # noqa: E402
+from simulator_bridge.osm_import import build_osm_scenario  # noqa: E402
+from simulator_bridge.scenario import Scenario  # noqa: E402
+from simulator_bridge.synthetic_city import build_default_scenario  # noqa: E402
 from simulator_bridge.simulation import Simulation  # noqa: E402
 from simulator_bridge.state_bus import MemoryStateBus, RedisStateBus  # noqa: E402
 

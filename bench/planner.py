@@ -60,8 +60,9 @@ from models.network import RoadNetwork  # noqa: E402
 from models.qnet import QNetConfig, RouteQNetwork  # noqa: E402
 from models.rewards import RewardWeights  # noqa: E402
 from service.planner import ModelSet, Planner  # noqa: E402
-from simulator_bridge.scenario import OSM_NETCONVERT_OPTIONS, Scenario  # noqa: E402
-from simulator_bridge import demand  # noqa: E402
+from simulator_bridge.osm_import import OSM_NETCONVERT_OPTIONS  # noqa: E402
+from simulator_bridge.scenario import Scenario  # noqa: E402
+from simulator_bridge import calibration  # noqa: E402
 
 sys.path.append(str(BENCH))
 from paths import congested_snapshot, largest_turn_component, routable_pairs  # noqa: E402
@@ -89,7 +90,7 @@ def convert_full_lust(work: Path) -> RoadNetwork:
     """The full LuST road network, converted as simulator_bridge.scenario builds it."""
     out = work / "lust-full.net.xml"
     subprocess.run(
-        [str(demand.SUMO_BIN_DIR / "netconvert"), "--osm-files", str(LUST_OSM), *OSM_NETCONVERT_OPTIONS, "--no-warnings", "-o", str(out)],
+        [str(calibration.SUMO_BIN_DIR / "netconvert"), "--osm-files", str(LUST_OSM), *OSM_NETCONVERT_OPTIONS, "--no-warnings", "-o", str(out)],
         check=True, capture_output=True,
     )  # fmt: skip
     return RoadNetwork.from_net_xml(out)

@@ -180,7 +180,7 @@ def _scenario_net_file(settings: Settings) -> Path:
 
     root = settings.scenario_dir
     if not root.exists() and settings.embedded and settings.build_scenario:
-        from simulator_bridge.scenario import build_default_scenario
+        from simulator_bridge.synthetic_city import build_default_scenario
 
         log.warning("no scenario at %s: building the default scenario there (takes a minute, once)", root)
         build_default_scenario(root)

@@ -68,7 +68,7 @@ def default_scenario_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The embedded default scenario: the one `make` built, or a fresh build."""
     if (DEFAULT_SCENARIO / "scenario.json").is_file():
         return DEFAULT_SCENARIO
-    from simulator_bridge.scenario import build_default_scenario
+    from simulator_bridge.synthetic_city import build_default_scenario
 
     out = tmp_path_factory.mktemp("scenario") / "default"
     build_default_scenario(out)

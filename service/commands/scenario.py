@@ -35,7 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_build(args: argparse.Namespace) -> int:
-    from simulator_bridge.scenario import build_default_scenario, build_osm_scenario, parse_bbox
+    from simulator_bridge.osm_import import build_osm_scenario, parse_bbox
+    from simulator_bridge.synthetic_city import build_default_scenario
 
     if args.default:
         if args.bbox:

@@ -14,15 +14,9 @@ from models.errors import ScenarioError
 from service.cli import main
 from simulator_bridge import demand
 from simulator_bridge.demand import DemandConfig
-from simulator_bridge.scenario import (
-    PERIODS,
-    Scenario,
-    build_default_scenario,
-    build_osm_scenario,
-    green_splits,
-    is_strongly_connected,
-    parse_bbox,
-)
+from simulator_bridge.osm_import import build_osm_scenario, parse_bbox
+from simulator_bridge.scenario import PERIODS, Scenario, is_strongly_connected
+from simulator_bridge.synthetic_city import build_default_scenario, green_splits
 from tests.conftest import LUST_CROP_BBOX
 
 # Demand that is cheap to simulate: used where only the network matters.
