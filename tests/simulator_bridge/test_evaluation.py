@@ -16,17 +16,10 @@ import pytest
 from models.bundle import LoadedBundle, load_bundle
 from models.preferences import DPM_V1
 from simulator_bridge.errors import EvaluationError
-from simulator_bridge.evaluation import (
-    RequestRecord,
-    _write_json,
-    _write_records,
-    evaluate,
-    goal_checks,
-    json_safe,
-    paired_realized,
-    render_markdown,
-    summarise,
-)
+from simulator_bridge.evaluation import evaluate
+from simulator_bridge.evaluation.episodes import RequestRecord
+from simulator_bridge.evaluation.report import goal_checks, json_safe, render_markdown, write_json, write_records
+from simulator_bridge.evaluation.statistics import paired_realized, summarise
 from simulator_bridge.scenario import Scenario
 
 REPO = Path(__file__).resolve().parents[2]
@@ -122,7 +115,7 @@ def test_report_json_is_strict_json_with_non_finite_numbers_as_null(tmp_path: Pa
         "nested": {"ci95": [float("nan"), 2.0], "pair": (1, float("nan"))}, "count": 3, "name": "x", "none": None,
     }  # fmt: skip
     path = tmp_path / "report.json"
-    _write_json(path, doc)
+    write_json(path, doc)
 
     def refuse(constant: str) -> None:
         raise AssertionError(f"{constant} is not JSON")
@@ -136,18 +129,25 @@ def test_report_json_is_strict_json_with_non_finite_numbers_as_null(tmp_path: Pa
     assert json_safe([True, 0]) == [True, 0]  # bools and ints are not floats to map
 
 
+def test_the_closed_loop_still_finds_json_safe_where_it_imports_it() -> None:
+    import simulator_bridge.evaluation
+
+    # simulator_bridge/closed_loop.py imports it from the package, not from its report module.
+    assert simulator_bridge.evaluation.json_safe is json_safe
+
+
 def test_a_failed_write_leaves_the_previous_report_whole(tmp_path: Path) -> None:
     path = tmp_path / "report.json"
-    _write_json(path, {"run": 1})
+    write_json(path, {"run": 1})
     with pytest.raises(TypeError):
-        _write_json(path, {"run": 2, "bad": object()})
+        write_json(path, {"run": 2, "bad": object()})
     assert json.loads(path.read_text()) == {"run": 1}
     assert [p.name for p in tmp_path.iterdir()] == ["report.json"]
 
 
 def test_requests_csv_carries_the_request_index_for_pairing(tmp_path: Path) -> None:
     path = tmp_path / "requests.csv"
-    _write_records(path, stranding_records())
+    write_records(path, stranding_records())
     rows = list(csv.DictReader(path.open(newline="")))
     assert [(r["policy"], r["index"]) for r in rows[:4]] == [("shortest-distance", "0"), ("shortest-distance", "1"),
                                                               ("shortest-distance", "2"), ("generic", "0")]  # fmt: skip
@@ -211,8 +211,8 @@ def test_outputs_do_not_share_a_fixed_temp_name(tmp_path: Path) -> None:
     # file of that name) collided there; each write now stages in a fresh temp file of its own.
     for name in ("report.tmp", "requests.tmp"):
         (tmp_path / name).write_text("someone else's")
-    _write_json(tmp_path / "report.json", {"run": 1})
-    _write_records(tmp_path / "requests.csv", stranding_records())
+    write_json(tmp_path / "report.json", {"run": 1})
+    write_records(tmp_path / "requests.csv", stranding_records())
     assert (tmp_path / "report.tmp").read_text() == (tmp_path / "requests.tmp").read_text() == "someone else's"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json", "report.tmp", "requests.csv", "requests.tmp"]
 
@@ -223,7 +223,7 @@ def test_figures_are_rendered_in_memory_and_written_whole(tmp_path: Path) -> Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from simulator_bridge.evaluation import plot_time_diff_cdf
+    from simulator_bridge.evaluation.plots import plot_time_diff_cdf
     from simulator_bridge.figures import save_figure
 
     path = tmp_path / "time_diff_cdf.png"

@@ -7,7 +7,9 @@ from typing import Any
 import pytest
 
 from models.preferences import DPM_V1
-from simulator_bridge.evaluation import RequestRecord, goal_checks, paired_difference, render_markdown, summarise
+from simulator_bridge.evaluation.episodes import RequestRecord
+from simulator_bridge.evaluation.report import goal_checks, render_markdown
+from simulator_bridge.evaluation.statistics import paired_difference, summarise
 
 
 def policy(

@@ -242,7 +242,8 @@ def test_a_seed_makes_a_training_run_repeatable(scenario: Scenario, tmp_path: Pa
 
 
 def test_route_map_draws_the_two_models_routes_for_the_same_request(scenario: Scenario, tmp_path: Path) -> None:
-    from simulator_bridge.evaluation import RequestRecord, route_map
+    from simulator_bridge.evaluation.episodes import RequestRecord
+    from simulator_bridge.evaluation.plots import route_map
 
     net = scenario.network
     from models.paths import CandidateGenerator
@@ -272,7 +273,7 @@ def test_route_map_draws_the_two_models_routes_for_the_same_request(scenario: Sc
 
 def test_the_shipped_generic_model_avoids_a_long_red_and_keeps_a_short_one(scenario: Scenario, tmp_path: Path) -> None:
     """The paper's Fig. 3 with the bundle `make run` serves (bundles/default/generic.bundle)."""
-    from simulator_bridge.evaluation import signal_route_map
+    from simulator_bridge.evaluation.plots import signal_route_map
 
     shipped = Path(__file__).resolve().parents[2] / "bundles" / "default" / "generic.bundle"
     bundle = load_bundle(shipped, expected_fingerprint=scenario.network.fingerprint)
