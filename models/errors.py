@@ -1,7 +1,9 @@
-"""User-facing errors. Each message says what is wrong and, where it can, how to fix it.
+"""User-facing errors of ``models``, and their base. Each message says what is wrong and, where it
+can, how to fix it.
 
 The CLI prints any ``EdgerouteError`` as one line and exits non-zero; the service maps them to
-problem+json responses. Anything else is a bug and keeps its traceback.
+problem+json responses (``service.errors.EDGEROUTE_ERROR_STATUS``). Anything else is a bug and keeps
+its traceback. ``simulator_bridge.errors`` and ``service.errors`` hold the other packages' errors.
 """
 
 
