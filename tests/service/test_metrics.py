@@ -80,6 +80,7 @@ def test_an_operators_folder_is_kept_but_cleared_of_an_earlier_runs_files(tmp_pa
 
 def test_serve_with_several_workers_runs_them_in_multiprocess_mode(monkeypatch: pytest.MonkeyPatch) -> None:
     import argparse
+    import logging
 
     import uvicorn
 
@@ -94,6 +95,7 @@ def test_serve_with_several_workers_runs_them_in_multiprocess_mode(monkeypatch: 
     monkeypatch.delenv(MULTIPROC_DIR_ENV, raising=False)
     monkeypatch.setenv("REDIS_URL", "redis://127.0.0.1:1/0")
     monkeypatch.setattr(uvicorn, "run", fake_run)
+    monkeypatch.setattr(logging, "basicConfig", lambda **kwargs: None)  # leave this process's logging as it is
     args = argparse.Namespace(host="127.0.0.1", port=8000, workers=3, log_level="warning")
     assert run_serve(args) == 0
     [(folder, existed, workers)] = seen
