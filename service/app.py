@@ -31,7 +31,7 @@ from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from service.bridge_process import SupervisedBridge
 from service.deps import KeyRing, Resources
-from service.errors import ProblemError, install_error_handlers, problem_response
+from service.errors import BodyTooLargeError, BundleConflictError, install_error_handlers, problem_response
 from service.jobs import JobRunner
 from service.live_state import BusFollower, LiveState
 from service.metrics import Metrics
@@ -40,7 +40,7 @@ from service.registry_watcher import RegistryWatcher
 from service.routers import drivers, models as models_router, ops, routes, vehicles
 from service.settings import Settings, load_settings
 from service.vehicles import VehicleRuntime
-from service.stores.base import BundleConflictError, BundleRecord
+from service.stores.base import BundleRecord
 
 log = logging.getLogger("edgeroute.service")
 
@@ -50,13 +50,6 @@ _UPLOAD_PATHS = re.compile(r"^/v1/(models|drivers/[^/]+/trajectories)/?$")
 
 
 # ---- body limits --------------------------------------------------------------------------------
-
-
-class BodyTooLargeError(ProblemError):
-    """A request body over its limit (raised while it streams in)."""
-
-    def __init__(self, limit: int) -> None:
-        super().__init__(413, f"the request body is over this endpoint's limit of {limit} bytes", slug="too-large", limit_bytes=limit)
 
 
 class BodyLimitMiddleware:
@@ -90,7 +83,7 @@ class BodyLimitMiddleware:
             if message["type"] == "http.response.start":
                 started = True
                 if resources is not None:
-                    resources.metrics.http_requests.inc(str(message["status"]))
+                    resources.metrics.responded(message["status"])
             await send(message)
 
         for name, value in scope.get("headers", ()):
@@ -125,7 +118,7 @@ class BodyLimitMiddleware:
             # (service.errors' handler for Exception), outside this middleware, so that response
             # never passes counting_send; it sends nothing once a response has started.
             if not started and resources is not None:
-                resources.metrics.http_requests.inc("500")
+                resources.metrics.responded(500)
             raise
 
     @staticmethod
@@ -187,7 +180,7 @@ def _scenario_net_file(settings: Settings) -> Path:
 
     root = settings.scenario_dir
     if not root.exists() and settings.embedded and settings.build_scenario:
-        from simulator_bridge.scenario import build_default_scenario
+        from simulator_bridge.synthetic_city import build_default_scenario
 
         log.warning("no scenario at %s: building the default scenario there (takes a minute, once)", root)
         build_default_scenario(root)

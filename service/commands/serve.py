@@ -52,7 +52,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.settings import SettingsError, load_settings
+    from service.errors import SettingsError
+    from service.settings import load_settings
 
     settings = load_settings()  # fail here, with one line, rather than in every worker
     if args.workers > 1 and settings.embedded:
@@ -63,8 +64,12 @@ def run_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     common = {"host": args.host, "port": args.port, "log_level": args.log_level, "proxy_headers": True}
     if args.workers > 1:
-        # Each worker process imports the app factory and reads the settings from the environment.
-        uvicorn.run("service.app:create_app", factory=True, workers=args.workers, **common)
+        from service.metrics import multiprocess_dir
+
+        # Each worker process imports the app factory and reads the settings from the environment,
+        # PROMETHEUS_MULTIPROC_DIR included: every worker's metrics go to files there.
+        with multiprocess_dir():
+            uvicorn.run("service.app:create_app", factory=True, workers=args.workers, **common)
     else:
         from service.app import create_app
 
