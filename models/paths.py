@@ -94,7 +94,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from models.errors import RouteQueryError, SnapshotFormatError, SnapshotMismatchError, UnreachableError
+from models.errors import RouteQueryError, SnapshotMismatchError, UnreachableError
 from models.network import RoadNetwork
 from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, Snapshot
 

@@ -42,7 +42,7 @@ from models.errors import (
     UnknownJunctionError,
     UnreachableError,
 )
-from simulator_bridge.errors import EvaluationError, FleetError, SyntheticDriverError, TrainConfigError
+from simulator_bridge.errors import ClosedLoopError, EvaluationError, FleetError, SyntheticDriverError, TrainConfigError
 
 log = logging.getLogger("edgeroute.service")
 
@@ -110,6 +110,7 @@ EDGEROUTE_ERROR_STATUS: tuple[tuple[type[EdgerouteError], int, str], ...] = (
     (TrainConfigError, 400, "bad-request"),
     (SyntheticDriverError, 400, "bad-request"),
     (FleetError, 400, "bad-request"),
+    (ClosedLoopError, 400, "bad-request"),
 )
 
 

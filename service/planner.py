@@ -54,7 +54,8 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from models.bundle import BundleError, BundleManifest, LoadedBundle
+from models.bundle import BundleManifest, LoadedBundle
+from models.errors import BundleError
 from models.errors import NoActiveModelError, RouteQueryError, UnreachableError
 from models.features import (
     NUM_CANDIDATE_FEATURES,

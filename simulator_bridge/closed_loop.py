@@ -38,8 +38,8 @@ import libsumo
 import numpy as np
 
 from models.atomic_write import open_atomic, write_atomic
-from models.errors import EdgerouteError
-from simulator_bridge.fleet import Fleet, FleetError, ServiceProcess, edge_node_env
+from simulator_bridge.errors import ClosedLoopError, FleetError
+from simulator_bridge.fleet import Fleet, ServiceProcess, edge_node_env
 from simulator_bridge.redis_client import connect
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
@@ -58,10 +58,6 @@ OPERATOR_KEY = "closed-loop-operator-key-0123456789"
 #: Service settings of an evaluation: the ETA re-plan cooldown is wall time, and the simulation runs
 #: many times faster than real time, so the default 15 s would allow about one ETA re-plan a trip.
 DEFAULT_SERVICE_ENV = {"EDGEROUTE_REPLAN_COOLDOWN_S": "1", "EDGEROUTE_TORCH_THREADS": "1"}
-
-
-class ClosedLoopError(EdgerouteError, ValueError):
-    """A closed-loop evaluation that cannot run as asked (bad policy, share, level or service)."""
 
 
 @dataclass(frozen=True)
@@ -577,7 +573,7 @@ def build_report(scenario: Scenario, config: ClosedLoopConfig, episodes: Sequenc
 
 
 def write_report(report: dict[str, Any], episodes: Sequence[Episode], out: Path) -> None:
-    from simulator_bridge.evaluation import json_safe
+    from simulator_bridge.evaluation.report import json_safe
 
     write_atomic(out / "report.json", json.dumps(json_safe(report), indent=2) + "\n")
     write_atomic(out / "report.md", render_markdown(report))

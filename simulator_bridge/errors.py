@@ -19,3 +19,7 @@ class SyntheticDriverError(EdgerouteError, ValueError):
 
 class FleetError(EdgerouteError):
     """The service answered a fleet vehicle with something it cannot drive, or not in time."""
+
+
+class ClosedLoopError(EdgerouteError, ValueError):
+    """A closed-loop evaluation that cannot run as asked (bad policy, share, level or service)."""

@@ -50,7 +50,7 @@ from simulator_bridge.evaluation.policies import (
     shortest_distance_policy,
     within_budget_policy,
 )
-from simulator_bridge.evaluation.report import REALIZED_WITHIN_OF_GENERIC, goal_checks, json_safe, render_markdown, write_json, write_records
+from simulator_bridge.evaluation.report import REALIZED_WITHIN_OF_GENERIC, goal_checks, render_markdown, write_json, write_records
 from simulator_bridge.evaluation.statistics import summarise
 from simulator_bridge.route_env import EnvConfig, RouteEnv
 from simulator_bridge.scenario import Scenario
@@ -135,6 +135,3 @@ def evaluate(
     write_records(out_dir / "requests.csv", all_records)
     return report
 
-
-#: ``simulator_bridge.closed_loop`` imports ``json_safe`` from here.
-__all__ = ["evaluate", "json_safe"]

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 
 from service.cli import main as cli
+from simulator_bridge.errors import ClosedLoopError
 from simulator_bridge.closed_loop import (
     POLICIES,
     ClosedLoopConfig,
-    ClosedLoopError,
     Episode,
     PlannedTrip,
     TripOutcome,

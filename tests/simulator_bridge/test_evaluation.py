@@ -129,13 +129,6 @@ def test_report_json_is_strict_json_with_non_finite_numbers_as_null(tmp_path: Pa
     assert json_safe([True, 0]) == [True, 0]  # bools and ints are not floats to map
 
 
-def test_the_closed_loop_still_finds_json_safe_where_it_imports_it() -> None:
-    import simulator_bridge.evaluation
-
-    # simulator_bridge/closed_loop.py imports it from the package, not from its report module.
-    assert simulator_bridge.evaluation.json_safe is json_safe
-
-
 def test_a_failed_write_leaves_the_previous_report_whole(tmp_path: Path) -> None:
     path = tmp_path / "report.json"
     write_json(path, {"run": 1})
