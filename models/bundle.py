@@ -32,6 +32,7 @@ from models.errors import BundleError
 
 if TYPE_CHECKING:
     from models.preferences import PreferenceVector
+    from models.qnet import RouteQNetwork
     from models.rewards import RewardWeights
 
 FORMAT_VERSION = 1
@@ -114,6 +115,29 @@ class LoadedBundle:
     manifest: BundleManifest
     state_dict: dict[str, torch.Tensor]
     sha256: str
+
+
+def q_network(bundle: LoadedBundle) -> "RouteQNetwork":
+    """The bundle's Q-network, in eval mode without gradients: the one loader of a bundle's weights.
+
+    Raises BundleError when the manifest's architecture is not a RouteQNetwork config or the
+    weights do not fit it (``load_bundle_bytes`` checks both, so only a hand-built bundle fails here).
+    """
+    from models.qnet import QNetConfig, RouteQNetwork
+
+    manifest = bundle.manifest
+    try:
+        config = QNetConfig.from_dict(manifest.architecture)
+    except (TypeError, ValueError) as exc:
+        raise BundleError(f"bundle {manifest.ref} architecture is not a RouteQNetwork config: {exc}") from None
+    qnet = RouteQNetwork(config)
+    try:
+        qnet.load_state_dict(bundle.state_dict, strict=True)
+    except RuntimeError as exc:
+        raise BundleError(f"bundle {manifest.ref} weights do not fit its architecture: {exc}") from None
+    qnet.eval()
+    qnet.requires_grad_(False)
+    return qnet
 
 
 def expected_tensors(architecture: dict[str, object]) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:

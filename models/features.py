@@ -71,7 +71,8 @@ import numpy as np
 import torch
 
 from models.network import ROAD_CURVED, JUNCTION_COMPLEX, RoadNetwork
-from models.preferences import TRAFFIC_HIGH_OCCUPANCY
+from models.preferences import TRAFFIC_HIGH_OCCUPANCY, PreferenceVector
+from models.rewards import RewardWeights, candidate_rewards
 from models.snapshot import Snapshot
 from models.travel_time import FREE_FLOW_PRIOR_VEHICLES, TRAVEL_TIME_TIME_CONSTANT_S
 
@@ -343,3 +344,25 @@ def candidate_features(candidates: Sequence[Any], ideal_time: float, k: int, imm
         values[2] = min(max(wait / actual, 0.0), 1.0)
         values[IMMEDIATE_REWARD_COLUMN] = float(immediate_rewards[row])
     return torch.tensor(rows, dtype=torch.float32)
+
+
+def candidate_inputs(
+    weights: RewardWeights,
+    network: RoadNetwork,
+    snapshot: Snapshot,
+    candidates: Sequence[Any],
+    ideal_time: float,
+    k: int,
+    preference: PreferenceVector | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A request's per-candidate model inputs: (masks, valid, candidate_x), padded to ``k``.
+
+    The one builder that training, evaluation and serving use: ``candidate_x``'s immediate rewards
+    are the candidates' rewards under the scoring model's ``weights`` and ``preference``.
+
+    Shapes:
+        masks (k, E) float32, valid (k,) bool, candidate_x (k, NUM_CANDIDATE_FEATURES) float32.
+    """
+    masks, valid = candidate_masks(candidates, network.num_edges, k)
+    rewards = candidate_rewards(weights, network, snapshot, candidates, ideal_time=ideal_time, preference=preference)
+    return masks, valid, candidate_features(candidates, ideal_time, k, rewards)

@@ -455,6 +455,33 @@ class CandidateGenerator:
         dist.setflags(write=False)
         return dist
 
+    def fastest_from_edge(self, start_edge: int, destination: int, snapshot: Snapshot) -> CandidatePath:
+        """The fastest route that begins by driving ``start_edge`` (a re-plan's start) and then makes
+        only allowed turns to ``destination``: the same search and cost model as ``candidates``.
+
+        Raises RouteQueryError for bad indices, UnreachableError when no such route exists.
+        """
+        if isinstance(start_edge, bool) or not isinstance(start_edge, Integral) or not 0 <= start_edge < self._edges:
+            raise RouteQueryError(f"start_edge must be an edge index in 0..{self._edges - 1}, got {start_edge!r}")
+        start_edge, destination = int(start_edge), self._check_junction("destination", destination)
+        check_snapshot(self.network, snapshot)
+        travel = edge_travel_times(self.network, snapshot)
+        cost = edge_costs(self.network, snapshot)
+        net = self.network
+        if int(net.edge_to[start_edge]) == destination:
+            return self.path_from_edges([start_edge], snapshot)
+        query = self._query(int(net.edge_from[start_edge]), destination, cost, travel)
+        dist, pred = dijkstra(query.forward, directed=True, indices=start_edge, return_predecessors=True)
+        arrival = dist[query.arriving] + query.weight[query.arriving]
+        arrival[query.arriving == start_edge] = np.inf  # the route continues past the start edge
+        if arrival.size == 0 or not np.isfinite(arrival.min()):
+            raise UnreachableError(
+                f"no drivable path from edge {net.edge_ids[start_edge]!r} to junction {net.junction_ids[destination]!r} "
+                "that makes only allowed turns; the destination cannot be reached from where the vehicle is"
+            )
+        edges, junctions = self._edge_path(_walk_to_root(pred.tolist(), int(query.arriving[int(np.argmin(arrival))])))
+        return self._evaluate(edges, junctions, travel, snapshot)
+
     def shortest_distance(self, source: int, destination: int, snapshot: Snapshot) -> CandidatePath:
         """The shortest path by length that makes only allowed turns (the evaluation baseline),
         with its times in this snapshot."""

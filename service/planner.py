@@ -51,25 +51,21 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
 
-from models.bundle import BundleManifest, LoadedBundle
-from models.errors import BundleError
-from models.errors import NoActiveModelError, RouteQueryError, UnreachableError
+from models.bundle import BundleManifest, LoadedBundle, q_network
+from models.errors import BundleError, NoActiveModelError, RouteQueryError, UnreachableError
 from models.features import (
     NUM_CANDIDATE_FEATURES,
     NUM_EDGE_FEATURES,
     NUM_NODE_FEATURES,
     FeatureBuilder,
     GraphFeatures,
-    candidate_features,
-    candidate_masks,
+    candidate_inputs,
 )
 from models.network import RoadNetwork
-from models.paths import CandidateGenerator, CandidatePath, check_snapshot, edge_costs, junction_costs, shared_length_fraction
+from models.paths import CandidateGenerator, CandidatePath, check_snapshot, shared_length_fraction
 from models.preferences import PreferenceVector, most_similar, preference_similarity
-from models.qnet import BasePass, QNetConfig, RouteQNetwork
+from models.qnet import BasePass, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
 from service.settings import DEFAULT_SIMILARITY_THRESHOLD, RouteChoice  # one default for the service and direct callers
@@ -127,17 +123,7 @@ class ActiveModel:
     def from_bundle(cls, bundle: LoadedBundle) -> "ActiveModel":
         """Build the Q-network of a bundle that ``models.bundle.load_bundle_bytes`` accepted."""
         manifest = bundle.manifest
-        try:
-            config = QNetConfig.from_dict(manifest.architecture)
-        except (TypeError, ValueError) as exc:
-            raise BundleError(f"bundle {manifest.ref} architecture is not a RouteQNetwork config: {exc}") from None
-        qnet = RouteQNetwork(config)
-        try:
-            qnet.load_state_dict(bundle.state_dict, strict=True)
-        except RuntimeError as exc:
-            raise BundleError(f"bundle {manifest.ref} weights do not fit its architecture: {exc}") from None
-        qnet.eval()
-        qnet.requires_grad_(False)
+        qnet = q_network(bundle)
         preference = manifest.preference_vector()
         if manifest.reward_weights.satisfaction > 0 and preference is None and manifest.kind == "generic":
             raise BundleError(
@@ -306,7 +292,6 @@ class Planner:
         self.features = FeatureBuilder(network)
         self._cache: OrderedDict[str, _BaseEntry] = OrderedDict()
         self._lock = threading.Lock()
-        self._turn_from = network.conn_from.astype(np.intp)
 
     # ---- public ---------------------------------------------------------------------------
 
@@ -372,8 +357,7 @@ class Planner:
     def score(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float) -> list[float]:
         """Q-values of candidate paths that share one source and destination (``plan``'s scoring);
         ``ideal_time`` is the request's Ti (``CandidateGenerator.ideal_time``)."""
-        masks, _ = candidate_masks(paths, self.network.num_edges, len(paths))
-        candidate_x = self.candidate_x(model, snapshot, paths, ideal_time)
+        masks, _, candidate_x = self.candidate_inputs(model, snapshot, paths, ideal_time)
         node_x = torch.from_numpy(self.features.node_features(paths[0].source, paths[0].destination))
         with torch.inference_mode():
             if not self.incremental:
@@ -384,10 +368,11 @@ class Planner:
             graph = GraphFeatures(node_x=node_x, edge_index=self.features.edge_index, edge_attr=edge_attr)
             return model.qnet.score_incremental(graph, masks, base, candidate_x=candidate_x).tolist()
 
-    def candidate_x(self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float) -> torch.Tensor:
-        """The candidate features ``model`` reads: their immediate rewards under its own weights and h_v."""
-        rewards = candidate_rewards(model.reward_weights, self.network, snapshot, paths, ideal_time=ideal_time, preference=model.preference)
-        return candidate_features(paths, ideal_time, len(paths), rewards)
+    def candidate_inputs(
+        self, model: ActiveModel, snapshot: Snapshot, paths: Sequence[CandidatePath], ideal_time: float
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(masks, valid, candidate_x) as ``model`` reads them: immediate rewards under its own weights and h_v."""
+        return candidate_inputs(model.reward_weights, self.network, snapshot, paths, ideal_time, len(paths), model.preference)
 
     def plan_from_edge(
         self,
@@ -432,7 +417,7 @@ class Planner:
         if end == destination:
             return [self.generator.path_from_edges([start_edge], snapshot)]
 
-        fastest = self._fastest_from_edge(start_edge, destination, snapshot)
+        fastest = self.generator.fastest_from_edge(start_edge, destination, snapshot).edges[1:]
         accepted: list[np.ndarray] = [fastest]
         if k > 1:
             pool = self.generator.candidates(end, destination, snapshot, _FROM_EDGE_POOL_FACTOR * k)
@@ -469,8 +454,7 @@ class Planner:
                     edge_index=self.features.edge_index,
                     edge_attr=edge_attr,
                 )
-                masks, valid = candidate_masks(paths, net.num_edges, len(paths))
-                candidate_x = self.candidate_x(model, snapshot, paths, self.generator.ideal_time(source, destination))
+                masks, valid, candidate_x = self.candidate_inputs(model, snapshot, paths, self.generator.ideal_time(source, destination))
                 with torch.inference_mode():
                     full = model.qnet(graph, masks, valid, candidate_x=candidate_x)
                     incremental = model.qnet.score_incremental(graph, masks, valid=valid, candidate_x=candidate_x)
@@ -502,32 +486,6 @@ class Planner:
             raise RouteQueryError(f"start_edge must be an edge index (RoadNetwork.edge_index converts ids), got {edge!r}")
         if not 0 <= edge < self.network.num_edges:
             raise RouteQueryError(f"start_edge index {edge} is out of range: the network has {self.network.num_edges} edges")
-
-    def _fastest_from_edge(self, start_edge: int, destination: int, snapshot: Snapshot) -> np.ndarray:
-        """Edges after ``start_edge`` of the fastest allowed route from it to ``destination``."""
-        net = self.network
-        cost = edge_costs(net, snapshot)
-        weight = cost.copy()
-        arriving = np.flatnonzero(net.edge_to == destination)
-        # As in models/paths.py: the edges into the destination cross no junction.
-        weight[arriving] -= junction_costs(net, snapshot)[arriving]
-        # scipy drops explicit zeros from a sparse graph; a zero-cost edge must stay an arc.
-        arc = np.maximum(weight[self._turn_from], 1e-9)
-        graph = csr_matrix((arc, net.conn_to, net.conn_indptr), shape=(net.num_edges, net.num_edges))
-        dist, pred = dijkstra(graph, directed=True, indices=start_edge, return_predecessors=True)
-        arrival = dist[arriving] + weight[arriving]
-        arrival[arriving == start_edge] = np.inf  # the route continues past the start edge
-        if arrival.size == 0 or not np.isfinite(arrival.min()):
-            raise UnreachableError(
-                f"no drivable path from edge {net.edge_ids[start_edge]!r} to junction {net.junction_ids[destination]!r} "
-                "that makes only allowed turns; the destination cannot be reached from where the vehicle is"
-            )
-        last = int(arriving[int(np.argmin(arrival))])
-        edges = [last]
-        while int(pred[edges[-1]]) != start_edge:
-            edges.append(int(pred[edges[-1]]))
-        edges.reverse()
-        return np.asarray(edges, dtype=np.int32)
 
     def _base(self, model: ActiveModel, snapshot: Snapshot, path: CandidatePath) -> tuple[torch.Tensor, BasePass]:
         """The model's base pass on this snapshot, from the cache or computed now."""

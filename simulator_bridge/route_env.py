@@ -41,12 +41,11 @@ from models.features import (
     EDGE_FEATURE_NAMES,
     NODE_FEATURE_NAMES,
     FeatureBuilder,
-    candidate_features,
-    candidate_masks,
+    candidate_inputs,
 )
 from models.paths import CandidateGenerator, CandidatePath
 from models.preferences import PreferenceVector
-from models.rewards import RewardBreakdown, RewardWeights, candidate_rewards, route_reward_from_snapshot
+from models.rewards import RewardBreakdown, RewardWeights, route_reward_from_snapshot
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
 from simulator_bridge.scenario import Scenario
@@ -254,17 +253,9 @@ class RouteEnv(gym.Env):
         started = time.perf_counter()
         candidates = self.paths.candidates(source, destination, snapshot, k=self.config.k)
         candidates_s = time.perf_counter() - started
-        masks, valid = candidate_masks(candidates, self.network.num_edges, self.config.k)
+        masks, valid, candidate_x = candidate_inputs(self.weights, self.network, snapshot, candidates, ideal_time, self.config.k, self.preference)
         observation = RouteObservation(
-            graph=self.features.build(snapshot, source, destination),
-            masks=masks,
-            valid=valid,
-            candidate_x=candidate_features(
-                candidates,
-                ideal_time,
-                self.config.k,
-                candidate_rewards(self.weights, self.network, snapshot, candidates, ideal_time=ideal_time, preference=self.preference),
-            ),
+            graph=self.features.build(snapshot, source, destination), masks=masks, valid=valid, candidate_x=candidate_x
         )
         features_s = time.perf_counter() - started - candidates_s
         vehicle_id = f"routed.{self._episode}.{self._served}"

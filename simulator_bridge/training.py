@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from models.atomic_write import write_atomic
-from models.bundle import BundleManifest, LoadedBundle, TrainingSummary, save_bundle, utc_now
+from models.bundle import BundleManifest, LoadedBundle, TrainingSummary, q_network, save_bundle, utc_now
 from models.dqn import DQNAgent, DQNConfig, ReplayBuffer
 from models.features import EDGE_FEATURES, NODE_FEATURES, feature_spec
 from models.preferences import DPM_V1, DPM_V2, PreferenceVector
@@ -178,7 +178,7 @@ def train(
     torch.set_num_threads(1)  # small graphs: threads cost more than they give, and SUMO needs a core
     agent = DQNAgent(dqn, qnet_config)
     if init_from is not None:
-        agent.load_q_weights(init_from.state_dict)
+        agent.load_q_weights(q_network(init_from).state_dict())  # the bundle loader's checks, then a copy
     buffer = ReplayBuffer(dqn.buffer_size, seed=config.seed)
     rng = np.random.default_rng(config.seed)
     env = RouteEnv(scenario, config.period, weights=config.weights, preference=config.preference, config=config.env, seed=config.seed)

@@ -9,14 +9,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from models.bundle import LoadedBundle
+from models.bundle import LoadedBundle, q_network
 from models.errors import UnreachableError
-from models.features import FeatureBuilder, candidate_masks
+from models.features import FeatureBuilder
 from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.snapshot import SIGNAL_RED, Snapshot
 from simulator_bridge.evaluation.episodes import RequestRecord
-from simulator_bridge.evaluation.policies import candidate_x_builder, qnet_of
+from simulator_bridge.evaluation.policies import inputs_builder
 from simulator_bridge.figures import save_figure
 from simulator_bridge.scenario import Scenario
 
@@ -98,15 +98,14 @@ def signal_route_map(
     for the long red and keeps it for the short one; the result says whether one was found.
     """
     net = scenario.network
-    qnet = qnet_of(bundle)
+    qnet = q_network(bundle)
     generator, features = CandidateGenerator(net), FeatureBuilder(net)
-    model_candidate_x = candidate_x_builder(bundle)
+    model_inputs = inputs_builder(bundle)
     free = Snapshot.free_flow(net)
 
     def choose(snapshot: Snapshot, source: int, destination: int) -> CandidatePath:
         paths = generator.candidates(source, destination, snapshot, k)
-        masks, valid = candidate_masks(paths, net.num_edges, k)
-        candidate_x = model_candidate_x(net, snapshot, paths, generator.ideal_time(source, destination), k)
+        masks, valid, candidate_x = model_inputs(net, snapshot, paths, generator.ideal_time(source, destination), k)
         with torch.no_grad():
             q = qnet(features.build(snapshot, source, destination), masks, valid, candidate_x=candidate_x)
         return paths[int(torch.argmax(q[: len(paths)]))]

@@ -8,12 +8,11 @@ from typing import Callable
 import numpy as np
 import torch
 
-from models.bundle import LoadedBundle
-from models.features import candidate_features
+from models.bundle import LoadedBundle, q_network
+from models.features import candidate_inputs
 from models.network import RoadNetwork
 from models.paths import CandidatePath
 from models.preferences import PreferenceVector
-from models.qnet import QNetConfig, RouteQNetwork
 from models.rewards import RewardWeights, candidate_rewards
 from models.snapshot import Snapshot
 from simulator_bridge.route_env import RouteEnv, RouteRequest
@@ -78,38 +77,31 @@ def within_budget_name(name: str, budget: float) -> str:
     return f"most-satisfying-within-{budget:.0%}[{name}]"
 
 
-def qnet_of(bundle: LoadedBundle) -> RouteQNetwork:
-    net = RouteQNetwork(QNetConfig.from_dict(bundle.manifest.architecture))
-    net.load_state_dict(bundle.state_dict)
-    return net.eval()
-
-
 def bundle_preference(bundle: LoadedBundle) -> PreferenceVector | None:
     return bundle.manifest.preference_vector()
 
 
-def candidate_x_builder(bundle: LoadedBundle) -> Callable[[RoadNetwork, Snapshot, list[CandidatePath], float, int], torch.Tensor]:
-    """``build(net, snapshot, paths, ideal_time, k)``: the candidate features as the bundle's model
-    reads them, with the immediate rewards under its own weights and attribute vector."""
+def inputs_builder(bundle: LoadedBundle) -> Callable[[RoadNetwork, Snapshot, list[CandidatePath], float, int], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """``build(net, snapshot, paths, ideal_time, k)``: (masks, valid, candidate_x) as the bundle's
+    model reads them (``models.features.candidate_inputs`` under its own weights and attribute vector)."""
     weights = bundle.manifest.weights()
     preference = bundle_preference(bundle)
 
-    def build(net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int) -> torch.Tensor:
-        rewards = candidate_rewards(weights, net, snapshot, paths, ideal_time=ideal_time, preference=preference)
-        return candidate_features(paths, ideal_time, k, rewards)
+    def build(net: RoadNetwork, snapshot: Snapshot, paths: list[CandidatePath], ideal_time: float, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return candidate_inputs(weights, net, snapshot, paths, ideal_time, k, preference)
 
     return build
 
 
 def model_policy(bundle: LoadedBundle) -> Policy:
-    net = qnet_of(bundle)
-    model_candidate_x = candidate_x_builder(bundle)
+    net = q_network(bundle)
+    model_inputs = inputs_builder(bundle)
 
     def choose(env: RouteEnv, req: RouteRequest) -> CandidatePath:
         # The env's observation carries rewards under the env's weights; this model reads its own.
-        candidate_x = model_candidate_x(env.network, req.snapshot, req.candidates, req.ideal_time, req.observation.masks.shape[0])
+        masks, valid, candidate_x = model_inputs(env.network, req.snapshot, req.candidates, req.ideal_time, req.observation.masks.shape[0])
         with torch.no_grad():
-            q = net(req.observation.graph, req.observation.masks, req.observation.valid, candidate_x=candidate_x)
+            q = net(req.observation.graph, masks, valid, candidate_x=candidate_x)
         return req.candidates[int(torch.argmax(q))]
 
     return Policy(bundle.manifest.id, choose)

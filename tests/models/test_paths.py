@@ -165,6 +165,21 @@ def test_timed_route_waits_for_the_green_it_reaches_by_hand(hand) -> None:
     assert timed_route(network, snapshot, np.array([AB, BD]), travel)[:2] == (49.0, 26.0)
 
 
+def test_fastest_from_edge_starts_by_driving_that_edge_by_hand(hand) -> None:
+    network, generator = hand
+    # From EA (a vehicle on it): EA then the detour A-C-D (10 + 25 + 21 s), since B's light is red for 100 s.
+    snapshot = hand_snapshot(network, ab_red_for=100.0)
+    route = generator.fastest_from_edge(EA, D, snapshot)
+    assert edge_list(route) == [EA, AC, CD] and route.actual_time == pytest.approx(56.0)
+    # Starting on AB, the route must go on along BD whatever B's light shows.
+    assert edge_list(generator.fastest_from_edge(AB, D, snapshot)) == [AB, BD]
+    assert edge_list(generator.fastest_from_edge(BD, D, snapshot)) == [BD]  # already on the last edge
+    with pytest.raises(UnreachableError):
+        generator.fastest_from_edge(AB, E, snapshot)
+    with pytest.raises(RouteQueryError, match="start_edge"):
+        generator.fastest_from_edge(99, D, snapshot)
+
+
 def test_shared_length_fraction_by_hand(hand) -> None:
     network, _ = hand
     # A-B-D (400 m) and A=B2-D (600 m) share BD, 200 m: 200 / 400.
