@@ -44,7 +44,7 @@ from service.stores.base import BundleRecord
 
 log = logging.getLogger("edgeroute.service")
 
-API_VERSION = "1.0.0"
+API_VERSION = "1.1.0"
 
 _UPLOAD_PATHS = re.compile(r"^/v1/(models|drivers/[^/]+/trajectories)/?$")
 

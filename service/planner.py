@@ -227,16 +227,16 @@ class RoutePlan:
     geometry: list[tuple[float, float]]
     """The route's polyline: (lon, lat) degrees, or (x, y) metres when ``geometry_crs`` is "xy"."""
     length_m: float
-    ideal_time: float
+    route_ideal_time_s: float
     """The route's free-flow seconds: at the speed limits, with the junctions' free-flow crossing."""
-    best_ideal_time: float
+    request_ideal_time_s: float
     """Ti of the request: the least free-flow seconds from the start to the destination over any
-    allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares ``eta`` with
+    allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares ``eta_s`` with
     it, as in training."""
-    eta: float
-    """Ta: seconds in the snapshot's traffic, with the expected signal waits and junction crossings."""
+    eta_s: float
+    """Ta: the route walked in time on the snapshot (``models.paths.timed_route``)."""
     edge_times: list[float]
-    """Seconds each route edge costs in the snapshot planned on (its share of ``eta``; the last
+    """Seconds each route edge costs in the snapshot planned on (its share of ``eta_s``; the last
     edge crosses no junction). ``service.replan.eta_degraded`` compares the remaining edges' share
     with the live costs."""
     reward: dict[str, float | None]
@@ -244,7 +244,7 @@ class RoutePlan:
     model: dict[str, Any]
     """id, version, kind, similarity (None for the generic model)."""
     candidates: list[dict[str, Any]]
-    """Every scored candidate: edges, q_value, eta, ideal_time, length_m, chosen."""
+    """Every scored candidate: edges, q_value, eta_s, route_ideal_time_s, length_m, chosen."""
     snapshot: dict[str, Any]
     """seq, sim_time, age_s, stale."""
     geometry_crs: Literal["lonlat", "xy"] = "lonlat"
@@ -557,9 +557,9 @@ class Planner:
             junctions=[net.junction_ids[j] for j in route.junctions.tolist()],
             geometry=geometry,
             length_m=route.length_m,
-            ideal_time=route.ideal_time,
-            best_ideal_time=ideal_time,
-            eta=route.actual_time,
+            route_ideal_time_s=route.ideal_time,
+            request_ideal_time_s=ideal_time,
+            eta_s=route.actual_time,
             edge_times=list(route.edge_times),
             reward=reward.to_dict(),
             model={"id": model.manifest.id, "version": model.manifest.version, "kind": model.kind, "similarity": similarity},
@@ -567,8 +567,8 @@ class Planner:
                 {
                     "edges": path.edge_ids(net),
                     "q_value": float(q),
-                    "eta": path.actual_time,
-                    "ideal_time": path.ideal_time,
+                    "eta_s": path.actual_time,
+                    "route_ideal_time_s": path.ideal_time,
                     "length_m": path.length_m,
                     "chosen": index == chosen,
                 }

@@ -86,12 +86,13 @@ class RouteGeometry(_Response):
     """Polyline of [lon, lat] pairs (``geometry_crs`` "lonlat"), or [x, y] metres ("xy")."""
     geometry_crs: Literal["lonlat", "xy"]
     length_m: float
-    ideal_time_s: float
+    route_ideal_time_s: float
     """This route's free-flow seconds (length / speed limit, and the junctions' free-flow crossing)."""
-    best_ideal_time_s: float
+    request_ideal_time_s: float
     """Ti of the request: the least free-flow seconds to the destination over any route; the
     reward's time term compares ``eta_s`` with it."""
     eta_s: float
+    """Ta: seconds to the destination, the route walked in time on the live state (docs/eta.md)."""
 
 
 class ModelChoicePublic(_Response):
@@ -105,8 +106,8 @@ class ModelChoicePublic(_Response):
 class CandidatePublic(_Response):
     edges: list[str]
     q_value: float
-    eta: float
-    ideal_time: float
+    eta_s: float
+    route_ideal_time_s: float
     length_m: float
     chosen: bool
 

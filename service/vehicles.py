@@ -358,7 +358,7 @@ class VehicleRuntime:
             return None
         if unless_slower_than is not None:
             current_eta, _ = replan.remaining_eta(unless_slower_than, view.snapshot, network)
-            if not replan.faster_enough(plan.eta, current_eta, resources.settings.replan_min_gain):
+            if not replan.faster_enough(plan.eta_s, current_eta, resources.settings.replan_min_gain):
                 state.last_eta_replan = time.time()  # checked: wait the cooldown before looking again
                 return None
         trips = resources.stores.trips

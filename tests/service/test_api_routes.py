@@ -48,14 +48,14 @@ def test_route_between_junction_ids_carries_route_model_candidates_and_snapshot(
     assert all(lon0 - 1e-3 <= lon <= lon1 + 1e-3 and lat0 - 1e-3 <= lat <= lat1 + 1e-3 for lon, lat in route["geometry"])
     expected_length = float(sum(net.length[net.edge_index[e]] for e in route["edges"]))
     assert abs(route["length_m"] - expected_length) < 0.5
-    assert route["eta_s"] >= route["ideal_time_s"] * (1 - 1e-6) > 0  # float32 travel times
+    assert route["eta_s"] >= route["route_ideal_time_s"] * (1 - 1e-6) > 0  # float32 travel times
     assert body["model"] == {"id": "generic", "version": 1, "kind": "generic", "similarity": None}
     candidates = body["candidates"]
     assert 1 <= len(candidates) <= 3 and sum(c["chosen"] for c in candidates) == 1
     chosen = next(c for c in candidates if c["chosen"])
     assert chosen["edges"] == route["edges"]
     assert chosen["q_value"] == max(c["q_value"] for c in candidates)
-    assert all(np.isfinite(c["q_value"]) and c["eta"] > 0 for c in candidates)
+    assert all(np.isfinite(c["q_value"]) and c["eta_s"] > 0 for c in candidates)
     assert body["snapshot"]["seq"] == snapshot.seq and body["snapshot"]["stale"] is False
     assert set(body["reward"]) >= {"time", "flow", "total"}
     assert body["trip"] is None and body["degraded"] == []
@@ -122,10 +122,10 @@ def test_free_flow_without_live_state_is_stale_and_congestion_changes_the_eta(ap
     slow = api.client.post("/v1/routes", json=route_body(api), headers=UNBOUND).json()
     assert slow["snapshot"]["seq"] == 7 and slow["snapshot"]["stale"] is False and slow["degraded"] == []
     # Every edge takes 1 / 0.25007 = 3.9989 times its free-flow time; the junctions' free-flow
-    # crossing (the rest of ideal_time_s) is paid as it is, plus any signal wait.
+    # crossing (the rest of route_ideal_time_s) is paid as it is, plus any signal wait.
     index = api.network.edge_index
     roads = float(api.network.free_flow_time[[index[e] for e in slow["route"]["edges"]]].sum())
-    crossings = slow["route"]["ideal_time_s"] - roads
+    crossings = slow["route"]["route_ideal_time_s"] - roads
     assert crossings >= 0
     assert slow["route"]["eta_s"] >= (1000.1 / 250.1 * roads + crossings) * (1 - 1e-5)
 

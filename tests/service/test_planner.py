@@ -237,16 +237,16 @@ def test_plan_is_a_connected_route_chosen_by_argmax_q(planner: Planner, models: 
         chosen = [i for i, c in enumerate(plan.candidates) if c["chosen"]]
         assert chosen == [int(np.argmax(q))]
         assert plan.candidates[chosen[0]]["edges"] == plan.edges
-        assert plan.eta == pytest.approx(plan.candidates[chosen[0]]["eta"])
-        assert sum(plan.edge_times) == pytest.approx(plan.eta, rel=1e-9)
+        assert plan.eta_s == pytest.approx(plan.candidates[chosen[0]]["eta_s"])
+        assert sum(plan.edge_times) == pytest.approx(plan.eta_s, rel=1e-9)
         route = np.array([network.edge_index[e] for e in plan.edges])
         # Ti of the route: free flow on its edges and through the junctions between them.
         crossed = float(network.junction_crossing_s[route[:-1]].sum())
         assert crossed > 0
-        assert plan.ideal_time == pytest.approx(float(network.free_flow_time[route].sum()) + crossed)
+        assert plan.route_ideal_time_s == pytest.approx(float(network.free_flow_time[route].sum()) + crossed)
         assert plan.length_m == pytest.approx(float(network.length[[network.edge_index[e] for e in plan.edges]].sum()))
         assert 1 <= len(plan.candidates) <= 4
-        etas = [c["eta"] for c in plan.candidates]
+        etas = [c["eta_s"] for c in plan.candidates]
         assert etas == sorted(etas)
         assert plan.model == {"id": "generic", "version": 1, "kind": "generic", "similarity": None}
         assert plan.snapshot["seq"] == 1 and plan.snapshot["sim_time"] == 100.0 and plan.snapshot["stale"] is True
@@ -305,8 +305,8 @@ def test_reward_components_follow_the_models_weights(planner: Planner, models: M
     assert r["total"] == pytest.approx(0.7 * r["time"] + 0.3 * r["flow"])
     # Ti is the request's best free-flow time, the same for every candidate.
     best = planner.generator.ideal_time(source, destination)
-    assert generic.best_ideal_time == pytest.approx(best) and generic.ideal_time >= best - 1e-9
-    assert r["time"] == pytest.approx(1.0 - math.erf(abs(best - generic.eta) / best))
+    assert generic.request_ideal_time_s == pytest.approx(best) and generic.route_ideal_time_s >= best - 1e-9
+    assert r["time"] == pytest.approx(1.0 - math.erf(abs(best - generic.eta_s) / best))
     assert r["flow"] == pytest.approx(1.0 - float(np.clip(snapshot.occupancy, 0, 1).mean()))
     personal = planner.plan(source, destination, snapshot, models, driver=DPM_V1)
     r = personal.reward
@@ -322,7 +322,7 @@ def test_plan_to_dict_is_plain_json(planner: Planner, models: ModelSet, network:
     data = json.loads(json.dumps(plan.to_dict()))
     assert data["edges"] == plan.edges and data["geometry"][0] == list(plan.geometry[0])
     assert set(data) == {
-        "edges", "junctions", "geometry", "geometry_crs", "length_m", "ideal_time", "best_ideal_time", "eta", "edge_times",
+        "edges", "junctions", "geometry", "geometry_crs", "length_m", "route_ideal_time_s", "request_ideal_time_s", "eta_s", "edge_times",
         "reward", "model", "candidates", "snapshot",
     }  # fmt: skip
 
@@ -348,7 +348,7 @@ def test_plan_from_edge_begins_with_that_edge_and_turns_legally(planner: Planner
         # The fastest continuation is at least as slow as the unconstrained fastest from the end
         # junction, and equal to it when that one starts with an allowed turn.
         free = generator.candidates(end, destination, snapshot, 1)[0]
-        fastest = min(c["eta"] for c in plan.candidates)
+        fastest = min(c["eta_s"] for c in plan.candidates)
         lower = float(cost[start_edge]) + free.actual_time
         if network.allows_turn(start_edge, int(free.edges[0])) and start_edge not in free.edges:
             assert fastest == pytest.approx(lower, rel=1e-9)
@@ -438,7 +438,7 @@ def test_plan_from_edge_takes_the_detour_round_a_forbidden_turn(square_models: M
     snapshot = Snapshot.free_flow(network)
     plan = Planner(network).plan_from_edge(network.edge_index["AB"], 2, snapshot, square_models)
     assert plan.edges == ["AB", "BA", "AD", "DC"]
-    assert plan.eta == pytest.approx(40.0)
+    assert plan.eta_s == pytest.approx(40.0)
     assert [c["edges"] for c in plan.candidates] == [["AB", "BA", "AD", "DC"]]
 
 
@@ -571,13 +571,13 @@ def test_baseline_route_choices_pick_by_eta_length_and_immediate_reward(network:
             assert len(chosen) == 1 and chosen[0]["edges"] == plan.edges
         model_plan = plans["model"]
         assert model_plan.candidates[int(np.argmax([c["q_value"] for c in model_plan.candidates]))]["chosen"]
-        assert plans["fastest"].eta == min(c["eta"] for c in plans["fastest"].candidates)
+        assert plans["fastest"].eta_s == min(c["eta_s"] for c in plans["fastest"].candidates)
         assert plans["shortest"].length_m == min(c["length_m"] for c in plans["shortest"].candidates)
         shortest = Planner(network).generator.shortest_distance(source, destination, snapshot)
         assert plans["shortest"].length_m == pytest.approx(shortest.length_m)
         greedy = plans["greedy"]
         paths = planners["greedy"].generator.candidates(source, destination, snapshot, 4)
-        totals = candidate_rewards(generic.reward_weights, network, snapshot, paths, ideal_time=greedy.best_ideal_time)
+        totals = candidate_rewards(generic.reward_weights, network, snapshot, paths, ideal_time=greedy.request_ideal_time_s)
         assert greedy.edges == paths[int(np.argmax(totals))].edge_ids(network)
         shortest_differed += plans["shortest"].edges != plans["fastest"].edges
     # The choices are not all the same route: on a busy snapshot the shortest is often not the fastest.
