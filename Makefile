@@ -37,6 +37,8 @@ test: $(DEFAULT_SCENARIO)/scenario.json redis-server
 bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/foundation.py --out bench/foundation.json
 	$(BIN)/python bench/planner.py
+	$(BIN)/python bench/eta.py --scenario scenarios/bench-lust-crop --seeds 5002 5003 5004 5005 5006 5007 5008 5009 --out bench/eta.json
+	$(BIN)/python bench/eta.py --scenario scenarios/default --seeds 5000 5001 5002 5003 --out bench/eta_default.json
 	$(BIN)/python bench/training.py
 	$(BIN)/python bench/service.py
 	$(BIN)/python bench/overload.py

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import libsumo  # noqa: E402
 
 from models.network import RoadNetwork  # noqa: E402
-from models.paths import QUEUE_DISCHARGE_SPEED_MPS, CandidateGenerator, edge_travel_times, signal_wait, timed_route  # noqa: E402
+from models.paths import CandidateGenerator, edge_travel_times, signal_wait, timed_route  # noqa: E402
 from models.snapshot import Snapshot  # noqa: E402
 from models.travel_time import TravelTimeSmoother  # noqa: E402
 from simulator_bridge.closed_loop import ClosedLoopConfig, episode_demand, write_demand  # noqa: E402
@@ -41,15 +41,15 @@ Estimator = Callable[[RoadNetwork, Snapshot, np.ndarray], float]
 def cycle_averaged(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray) -> float:
     """The estimate before green windows: each edge's averaged travel time, plus the wait every red
     light shows now, whenever the vehicle gets there."""
-    travel = np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
+    travel = edge_travel_times(network, snapshot)
     wait = signal_wait(network, snapshot)
     return float(travel[edges].sum() + wait[edges[:-1]].sum() + network.junction_crossing_s[edges[:-1]].sum())
 
 
 def green_windows(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray) -> float:
-    """The planner's Ta (``models.paths.timed_route``): the wait of the green window the vehicle
-    reaches, the queue ahead of it, and the run to each stop line."""
-    return timed_route(network, snapshot, edges, edge_travel_times(network, snapshot))[0]
+    """The planner's ``eta_s`` (``models.paths.timed_route``): the run to each stop line, the wait
+    of the green window the vehicle reaches there, and the queue ahead of it."""
+    return timed_route(network, snapshot, edges)[0]
 
 
 ESTIMATORS: dict[str, Estimator] = {"cycle_averaged": cycle_averaged, "green_windows": green_windows}

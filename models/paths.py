@@ -4,33 +4,38 @@ The DQN chooses among K candidate routes (the paper's action space, K=4), so eve
 return K paths quickly, the fastest among them, and the others must be genuine alternatives
 rather than the fastest path with one block swapped.
 
-**Cost model** (:func:`edge_costs`). Driving edge *e* now costs its travel time up to its end
-plus crossing the junction there: the wait at a light, the queue ahead discharging and the time on
-the junction's internal lanes (:func:`junction_costs`):
+**Cost model** (:func:`edge_costs`). Driving edge *e* now costs the snapshot's travel time
+(length / mean speed, averaged by ``models.travel_time``) plus crossing the junction at its end:
+the expected signal wait and the time on the junction's internal lanes (:func:`junction_costs`):
 
     cost(e) = travel(e) + junction(e)
     travel(e) = min(travel_time(e), length(e) / QUEUE_DISCHARGE_SPEED_MPS)
-                (on a signalised edge also at most free_flow(e) * SIGNALISED_RUN_FACTOR)
-    junction(e) = wait(e) + queue(e) + crossing(e)
+    junction(e) = wait(e) + crossing(e)
     wait(e) = time_to_green(e)  if e is signalised and its light is not green (red or yellow)
             = MAX_SIGNAL_WAIT_S if so, and the light will never turn green (time_to_green +inf)
             = 0                 otherwise
-    queue(e) = QUEUE_HEADWAY_S * vehicles on e / lanes of e, on a signalised edge
     crossing(e) = RoadNetwork.junction_crossing_s[e]   (free-flow seconds on the internal lanes)
 
 The cap on travel(e) matters on queued edges: SUMO reports length / mean speed, which grows
-without bound while the vehicles on an edge stand still at a red light, although the queue will
-discharge within a signal cycle. The light is charged by wait(e) and queue(e) instead.
+without bound while the vehicles on an edge stand still at a red light (we saw 10^5 s), although
+the queue will discharge within a signal cycle. ``QUEUE_DISCHARGE_SPEED_MPS`` (1 m/s, a slow
+stop-and-go crawl) bounds it; the red light itself is charged separately by wait(e). A path's
+``actual_time`` (Ta, the reward's time term, what the bundles were trained on) is this cost.
 
-**A route's time** Ta (:func:`timed_route`) walks the route in time: the wait at each light is
-the one of the green window the vehicle reaches (:func:`wait_for_green`, from the snapshot's
-``time_to_red``, ``green_time`` and ``cycle_time``), not the one it shows now. The searches use
-the static cost above; every candidate's Ta, ``actual_time``, is the walk, and the candidates are
-ranked by it. ``bench/eta.py`` measures both against the trips SUMO drives (docs/eta.md).
+**ETA** (:func:`timed_route`): what a driver is told, ``eta_s``, walks the path in time instead:
+each edge's run to its stop line (on a signalised edge at most free flow ×
+``SIGNALISED_RUN_FACTOR``: the averaged travel time there includes standing at red), then the wait
+of the green window the vehicle reaches (:func:`wait_for_green`, from the snapshot's
+``time_to_red``, ``green_time`` and ``cycle_time``), not the one the light shows now, then the
+queue ahead discharging (``QUEUE_HEADWAY_S`` per vehicle per lane). It predicts the trip better,
+but ranking routes by it routed worse in the closed loop (it underrates jammed signalised edges),
+so the searches and the ranking keep the cost above (docs/eta.md gives both measurements).
 
 This is the paper's Fig. 3 behaviour: a light that will stay red for another 120 s makes a
 detour faster. The junction is charged when the vehicle crosses it at the edge's end, so a path
-does not pay it on its last edge: arriving at the destination crosses no junction.
+does not pay it on its last edge: arriving at the destination crosses no junction. The
+search honours that exactly (see the weights q below), so the fastest candidate's
+``actual_time`` is the true minimum of this model over the routes SUMO allows.
 
 **Ideal time** Ti sums length / speed limit over the path, plus the free-flow crossing of each
 junction it passes, and **actual time** Ta sums the cost above, as the paper's reward needs (Ti has
@@ -161,27 +166,27 @@ def wait_for_green(snapshot: Snapshot, edge: int, after_s: float) -> float:
     return 0.0 if into < green else cycle - into
 
 
-def timed_route(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray, travel: np.ndarray) -> tuple[float, float, list[float]]:
-    """(Ta, its waiting part, each edge's share) of a route, walking it in time from the snapshot.
+def timed_route(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray, run: np.ndarray | None = None) -> tuple[float, list[float]]:
+    """(ETA, each edge's share) of a route, walking it in time from the snapshot.
 
-    Each edge takes ``travel[e]``; at its end the vehicle waits for the green it reaches
-    (``wait_for_green``, at the time it gets there) and for the queue ahead to discharge
-    (``queue_discharge``), then crosses the junction. The last edge's junction is not crossed.
+    Each edge takes its run to the stop line (``run``, default ``run_times``); there the vehicle
+    waits for the green it reaches (``wait_for_green``, at the time it gets there) and for the queue
+    ahead to discharge (``queue_discharge``), then crosses the junction. The last edge's junction
+    is not crossed.
     """
+    run = run_times(network, snapshot) if run is None else run
     crossing = network.junction_crossing_s
     queue = queue_discharge(network, snapshot)
-    clock = waited = 0.0
+    clock = 0.0
     shares: list[float] = []
     last = len(edges) - 1
     for i, e in enumerate(edges.tolist()):
-        share = float(travel[e])
+        share = float(run[e])
         if i < last:
-            wait = wait_for_green(snapshot, e, clock + share) + float(queue[e])
-            waited += wait
-            share += wait + float(crossing[e])
+            share += wait_for_green(snapshot, e, clock + share) + float(queue[e]) + float(crossing[e])
         clock += share
         shares.append(share)
-    return clock, waited, shares
+    return clock, shares
 
 
 QUEUE_DISCHARGE_SPEED_MPS = 1.0
@@ -196,9 +201,14 @@ IDEAL_TIME_CACHE_SIZE = 1024
 
 
 def edge_travel_times(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """Seconds to drive each edge now up to its end, capped for standing queues and, on signalised
-    edges, for the time stood at red (module docstring's travel(e))."""
-    travel = np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
+    """Seconds to drive each edge now, capped for standing queues (module docstring's travel(e))."""
+    return np.minimum(snapshot.travel_time.astype(np.float64), network.length / QUEUE_DISCHARGE_SPEED_MPS)
+
+
+def run_times(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
+    """Seconds to each edge's stop line for the ETA walk: its travel time, on a signalised edge at
+    most free flow × ``SIGNALISED_RUN_FACTOR`` (the light itself is charged by the walk)."""
+    travel = edge_travel_times(network, snapshot)
     return np.where(network.signalised, np.minimum(travel, network.free_flow_time * SIGNALISED_RUN_FACTOR), travel)
 
 
@@ -210,10 +220,9 @@ def queue_discharge(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
 
 
 def junction_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """Seconds to cross the junction at each edge's end now: the signal wait and queue discharge
-    plus the free-flow time on its internal lanes (module docstring's junction(e)). A route's last
-    edge does not pay it."""
-    return signal_wait(network, snapshot) + queue_discharge(network, snapshot) + network.junction_crossing_s
+    """Seconds to cross the junction at each edge's end now: the signal wait plus the free-flow
+    time on its internal lanes (module docstring's junction(e)). A route's last edge does not pay it."""
+    return signal_wait(network, snapshot) + network.junction_crossing_s
 
 
 def edge_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
@@ -252,9 +261,10 @@ class CandidatePath:
     junctions: np.ndarray  # int32 junction indices, len(edges) + 1
     length_m: float
     ideal_time: float  # Ti: sum of length / speed limit and the junctions' free-flow crossing
-    actual_time: float  # Ta: the route walked in time (``timed_route``): travel, waits at lights, crossings
-    signal_wait: float  # the waiting-at-lights part of actual_time (green windows and queues)
-    edge_times: tuple[float, ...] = ()  # each edge's share of actual_time, in driving order
+    actual_time: float  # Ta: the searches' cost of the path (travel times, the waits lights show now, crossings)
+    signal_wait: float  # the signal-wait part of actual_time
+    eta_s: float = math.nan  # the ETA told to a driver: the path walked in time (``timed_route``)
+    edge_times: tuple[float, ...] = ()  # each edge's share of eta_s, in driving order
 
     @property
     def source(self) -> int:
@@ -686,7 +696,10 @@ class CandidateGenerator:
 
     def _evaluate(self, edges: np.ndarray, junctions: np.ndarray, travel: np.ndarray, snapshot: Snapshot) -> CandidatePath:
         net = self.network
-        actual_s, wait_s, shares = timed_route(net, snapshot, edges, travel)
+        wait = signal_wait(net, snapshot)
+        wait_s = float(wait[edges[:-1]].sum())  # the last edge's junction is not crossed
+        crossing_s = float(net.junction_crossing_s[edges[:-1]].sum())
+        eta_s, shares = timed_route(net, snapshot, edges)
         edges = edges.astype(np.int32, copy=True)
         junctions = junctions.astype(np.int32, copy=True)
         edges.setflags(write=False)
@@ -696,8 +709,9 @@ class CandidateGenerator:
             junctions=junctions,
             length_m=float(net.length[edges].sum()),
             ideal_time=free_flow_route_time(net, edges),
-            actual_time=actual_s,
+            actual_time=float(travel[edges].sum()) + wait_s + crossing_s,
             signal_wait=wait_s,
+            eta_s=eta_s,
             edge_times=tuple(shares),
         )
 

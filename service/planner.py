@@ -559,7 +559,7 @@ class Planner:
             length_m=route.length_m,
             route_ideal_time_s=route.ideal_time,
             request_ideal_time_s=ideal_time,
-            eta_s=route.actual_time,
+            eta_s=route.eta_s,
             edge_times=list(route.edge_times),
             reward=reward.to_dict(),
             model={"id": model.manifest.id, "version": model.manifest.version, "kind": model.kind, "similarity": similarity},
@@ -567,7 +567,7 @@ class Planner:
                 {
                     "edges": path.edge_ids(net),
                     "q_value": float(q),
-                    "eta_s": path.actual_time,
+                    "eta_s": path.eta_s,
                     "route_ideal_time_s": path.ideal_time,
                     "length_m": path.length_m,
                     "chosen": index == chosen,

@@ -52,7 +52,7 @@ import numpy as np
 from models.behaviour import BehaviourEstimator
 from models.errors import RouteQueryError
 from models.network import RoadNetwork
-from models.paths import check_snapshot, edge_travel_times, free_flow_route_time, timed_route
+from models.paths import check_snapshot, free_flow_route_time, timed_route
 from models.preferences import ATTRIBUTES, VOCABULARY, edge_attribute_codes
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
@@ -122,7 +122,7 @@ def remaining_eta(remaining: Sequence[str] | Sequence[int], snapshot: Snapshot, 
     """(ETA, ideal time) in seconds of the remaining edges in this snapshot (module docstring)."""
     indices = _edge_indices(remaining, network)
     check_snapshot(network, snapshot)
-    eta = timed_route(network, snapshot, indices, edge_travel_times(network, snapshot))[0]
+    eta = timed_route(network, snapshot, indices)[0]
     ideal = free_flow_route_time(network, indices)
     return eta, ideal
 

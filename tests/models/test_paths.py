@@ -31,7 +31,6 @@ from models.paths import (
     CandidateGenerator,
     CandidatePath,
     edge_costs,
-    junction_costs,
     shared_length_fraction,
     signal_wait,
     timed_route,
@@ -153,16 +152,19 @@ def test_wait_for_green_follows_the_window_by_hand(hand) -> None:
 def test_timed_route_waits_for_the_green_it_reaches_by_hand(hand) -> None:
     network, generator = hand
     snapshot = with_window(hand_snapshot(network, ab_red_for=30.0), AB, time_to_red=50.0, green_time=20.0, cycle_time=60.0)
-    travel = np.array(TRAVEL_TIME)
-    # A-B-D: 12 s on AB, then 18 s until B's green at 30 s, then 11 s on BD.
-    total, waited, shares = timed_route(network, snapshot, np.array([AB, BD]), travel)
-    assert (total, waited, shares) == (41.0, 18.0, [30.0, 11.0])
-    # The candidates' Ta is the same walk: the red at B costs 18 s, not the 30 s it shows now.
+    # A-B-D: 12 s to B's stop line (AB's travel time, within free flow 10 s x 1.2), then 18 s until
+    # B's green at 30 s, then 11 s on BD.
+    assert timed_route(network, snapshot, np.array([AB, BD])) == (41.0, [30.0, 11.0])
+    # A candidate's eta_s is that walk; its Ta stays the searches' cost, with the 30 s B shows now.
     direct = next(p for p in generator.candidates(A, D, snapshot, k=4) if edge_list(p) == [AB, BD])
-    assert (direct.actual_time, direct.signal_wait, direct.edge_times) == (41.0, 18.0, (30.0, 11.0))
-    # Four vehicles on AB's one lane discharge at QUEUE_HEADWAY_S (2 s) each once it is green: 8 s more at B.
+    assert (direct.eta_s, direct.edge_times) == (41.0, (30.0, 11.0))
+    assert (direct.actual_time, direct.signal_wait) == (53.0, 30.0)
+    # Four vehicles on AB's one lane discharge at QUEUE_HEADWAY_S (2 s) each: 8 s more at B.
     snapshot.vehicle_count[AB] = 4
-    assert timed_route(network, snapshot, np.array([AB, BD]), travel)[:2] == (49.0, 26.0)
+    assert timed_route(network, snapshot, np.array([AB, BD]))[0] == 41.0 + 4 * QUEUE_HEADWAY_S
+    # A run slower than free flow x SIGNALISED_RUN_FACTOR on a signalised edge is time stood at red.
+    slow = with_window(hand_snapshot(network, ab_travel=40.0), AB, time_to_red=60.0, green_time=60.0, cycle_time=60.0)
+    assert timed_route(network, slow, np.array([AB, BD]))[0] == pytest.approx(10.0 * SIGNALISED_RUN_FACTOR + 11.0)
 
 
 def test_fastest_from_edge_starts_by_driving_that_edge_by_hand(hand) -> None:
@@ -230,16 +232,13 @@ def test_overlap_bound_rejects_paths_that_share_too_much(hand) -> None:
 
 def test_parallel_edges_are_separate_candidates_and_stretch_bounds_them(hand) -> None:
     network, generator = hand
-    # AB is jammed: 44 vehicles queue on its one lane before the light at B, 88 s to discharge, so
-    # 12 + 88 = 100 s. Detour 46 s is fastest; A=B2-D (45 + 11 = 56 s) is within twice that;
+    # AB is jammed (100 s). Detour 46 s is fastest; A=B2-D (45 + 11 = 56 s) is within twice that;
     # A-B-D (100 + 11 = 111 s) is not.
-    jammed = hand_snapshot(network)
-    jammed.vehicle_count[AB] = 44
+    jammed = hand_snapshot(network, ab_travel=100.0)
     paths = generator.candidates(A, D, jammed, k=4)
     assert [edge_list(p) for p in paths] == [[AC, CD], [AB2, BD]]
     loose = CandidateGenerator(network, max_stretch=2.0)
     assert [edge_list(p) for p in loose.candidates(A, D, jammed, k=4)] == [[AC, CD], [AB2, BD], [AB, BD]]
-    assert loose.candidates(A, D, jammed, k=4)[2].actual_time == pytest.approx(111.0)
     tight = CandidateGenerator(network, max_stretch=0.1)
     assert [edge_list(p) for p in tight.candidates(A, D, jammed, k=4)] == [[AC, CD]]
 
@@ -494,12 +493,11 @@ def lust_network(lust_osm: Path, tmp_path_factory: pytest.TempPathFactory) -> Ro
 
 
 def busy_snapshot(network: RoadNetwork, seed: int) -> Snapshot:
-    """Travel times 1-3x free flow, up to 9 vehicles per edge and half the lights red for up to a minute."""
+    """Travel times 1-3x free flow and half the lights red for up to a minute."""
     rng = np.random.default_rng(seed)
     snapshot = Snapshot.free_flow(network)
     red = network.signalised & (rng.random(network.num_edges) < 0.5)
     snapshot.travel_time = (network.free_flow_time * rng.uniform(1, 3, network.num_edges)).astype(np.float32)
-    snapshot.vehicle_count = rng.integers(0, 10, network.num_edges).astype(np.int32)
     snapshot.signal_state = np.where(red, SIGNAL_RED, snapshot.signal_state).astype(np.int8)
     snapshot.time_to_green = np.where(red, rng.uniform(0, 60, network.num_edges), 0).astype(np.float32)
     return snapshot
@@ -537,12 +535,9 @@ class LineGraphReference:
         every = {(a[2], b[2]) for a, b in self.graph.edges()}
         assert allowed <= every, "an allowed turn joins edges that do not meet"
         self.graph.remove_edges_from([(a, b) for a, b in list(self.graph.edges()) if (a[2], b[2]) not in allowed])
-        travel = snapshot.travel_time.astype(np.float64)
-        signalised = network.signalised
-        self.travel = np.where(signalised, np.minimum(travel, network.free_flow_time * SIGNALISED_RUN_FACTOR), travel)
-        self.wait = np.where(signalised & (snapshot.signal_state != SIGNAL_GREEN), snapshot.time_to_green, 0.0)
-        queue = np.where(signalised, QUEUE_HEADWAY_S * snapshot.vehicle_count / network.lanes, 0.0)
-        self.wait = self.wait + queue + network.junction_crossing_s
+        self.travel = snapshot.travel_time.astype(np.float64)
+        self.wait = np.where(network.signalised & (snapshot.signal_state != SIGNAL_GREEN), snapshot.time_to_green, 0.0)
+        self.wait = self.wait + network.junction_crossing_s
 
     def fastest(self, source: int, destination: int, weight: str = "time") -> float:
         """Least cost from source to destination (inf when the turns allow no path)."""
@@ -567,11 +562,6 @@ class LineGraphReference:
             return math.inf
         finally:
             graph.remove_nodes_from(["S", "T"])
-
-
-def static_cost(network: RoadNetwork, snapshot: Snapshot, path: CandidatePath) -> float:
-    """A path's cost in the searches' static model: edge costs, less the last edge's junction."""
-    return float(edge_costs(network, snapshot)[path.edges].sum() - junction_costs(network, snapshot)[path.edges[-1]])
 
 
 def check_candidates(
@@ -614,14 +604,12 @@ def check_candidates(
             assert again.ideal_time == pytest.approx(float(network.free_flow_time[edges].sum() + crossed))
         times = [p.actual_time for p in paths]
         assert times == sorted(times)
-        # The search is exact on the static cost model; Ta (the walk in time) then ranks the candidates.
-        static = [static_cost(network, snapshot, p) for p in paths]
-        assert min(static) == pytest.approx(fastest, rel=1e-9)
+        assert paths[0].actual_time == pytest.approx(fastest, rel=1e-9)
         for i, a in enumerate(paths):
             for b in paths[i + 1 :]:
                 assert not np.array_equal(a.edges, b.edges), "duplicate candidate"
                 assert shared_length_fraction(a.edges, b.edges, network.length) <= bound + 1e-9
-        assert max(static) <= min(static) * (1 + generator.settings.max_stretch) + 1e-6
+                assert b.actual_time <= paths[0].actual_time * (1 + generator.settings.max_stretch) + 1e-6
     return total
 
 

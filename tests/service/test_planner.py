@@ -246,8 +246,7 @@ def test_plan_is_a_connected_route_chosen_by_argmax_q(planner: Planner, models: 
         assert plan.route_ideal_time_s == pytest.approx(float(network.free_flow_time[route].sum()) + crossed)
         assert plan.length_m == pytest.approx(float(network.length[[network.edge_index[e] for e in plan.edges]].sum()))
         assert 1 <= len(plan.candidates) <= 4
-        etas = [c["eta_s"] for c in plan.candidates]
-        assert etas == sorted(etas)
+        assert all(c["eta_s"] > 0 for c in plan.candidates)
         assert plan.model == {"id": "generic", "version": 1, "kind": "generic", "similarity": None}
         assert plan.snapshot["seq"] == 1 and plan.snapshot["sim_time"] == 100.0 and plan.snapshot["stale"] is True
         assert 0.0 <= plan.snapshot["age_s"] < 60.0
@@ -306,7 +305,10 @@ def test_reward_components_follow_the_models_weights(planner: Planner, models: M
     # Ti is the request's best free-flow time, the same for every candidate.
     best = planner.generator.ideal_time(source, destination)
     assert generic.request_ideal_time_s == pytest.approx(best) and generic.route_ideal_time_s >= best - 1e-9
-    assert r["time"] == pytest.approx(1.0 - math.erf(abs(best - generic.eta_s) / best))
+    # The time term compares Ta, the searches' cost of the route (not the walked eta_s), with Ti.
+    route = [network.edge_index[e] for e in generic.edges]
+    ta = planner.generator.path_from_edges(route, snapshot).actual_time
+    assert r["time"] == pytest.approx(1.0 - math.erf(abs(best - ta) / best))
     assert r["flow"] == pytest.approx(1.0 - float(np.clip(snapshot.occupancy, 0, 1).mean()))
     personal = planner.plan(source, destination, snapshot, models, driver=DPM_V1)
     r = personal.reward
@@ -348,7 +350,7 @@ def test_plan_from_edge_begins_with_that_edge_and_turns_legally(planner: Planner
         # The fastest continuation is at least as slow as the unconstrained fastest from the end
         # junction, and equal to it when that one starts with an allowed turn.
         free = generator.candidates(end, destination, snapshot, 1)[0]
-        fastest = min(c["eta_s"] for c in plan.candidates)
+        fastest = min(r.actual_time for r in planner.candidates_from_edge(start_edge, destination, snapshot, 4))
         lower = float(cost[start_edge]) + free.actual_time
         if network.allows_turn(start_edge, int(free.edges[0])) and start_edge not in free.edges:
             assert fastest == pytest.approx(lower, rel=1e-9)
@@ -571,7 +573,8 @@ def test_baseline_route_choices_pick_by_eta_length_and_immediate_reward(network:
             assert len(chosen) == 1 and chosen[0]["edges"] == plan.edges
         model_plan = plans["model"]
         assert model_plan.candidates[int(np.argmax([c["q_value"] for c in model_plan.candidates]))]["chosen"]
-        assert plans["fastest"].eta_s == min(c["eta_s"] for c in plans["fastest"].candidates)
+        # Candidates come sorted by Ta, the searches' cost: the fastest is the first.
+        assert plans["fastest"].candidates[0]["chosen"]
         assert plans["shortest"].length_m == min(c["length_m"] for c in plans["shortest"].candidates)
         shortest = Planner(network).generator.shortest_distance(source, destination, snapshot)
         assert plans["shortest"].length_m == pytest.approx(shortest.length_m)
