@@ -70,6 +70,8 @@ TRAFFIC_HIGH_OCCUPANCY = 0.3
 
 BASE_WEIGHT = 1.0
 PRIORITY_WEIGHT = 2.0
+# An attribute the driver is indifferent to (a route-choice profile's "no preference") does not count.
+INDIFFERENT_WEIGHT = 0.0
 
 # Offsets of each attribute's one-hot block inside the encoded vector.
 _BLOCK_START: dict[str, int] = {}
@@ -93,7 +95,9 @@ class PreferenceVector:
     """A driver's preferred road environment and the attributes that must match.
 
     The four value fields use ``VOCABULARY``; ``priorities`` is a subset of ``ATTRIBUTES`` (order is
-    kept, duplicates are rejected). Doubles as a model bundle's environment vector h_v.
+    kept, duplicates are rejected); ``indifferent`` names attributes the driver has no preference
+    on (weight ``INDIFFERENT_WEIGHT``: their value does not count), disjoint from ``priorities``.
+    Doubles as a model bundle's environment vector h_v.
     """
 
     road_type: str
@@ -101,6 +105,7 @@ class PreferenceVector:
     complexity: str
     traffic: str
     priorities: tuple[str, ...] = field(default=())
+    indifferent: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
         for name in ATTRIBUTES:
@@ -113,7 +118,16 @@ class PreferenceVector:
                 raise PreferenceError(f"unknown priority {name!r}: priorities must be among {', '.join(ATTRIBUTES)}")
         if len(set(priorities)) != len(priorities):
             raise PreferenceError(f"priorities {list(priorities)} name an attribute twice")
+        if isinstance(self.indifferent, str):
+            raise PreferenceError(f"indifferent must be a list of attribute names, got the string {self.indifferent!r}")
+        indifferent = tuple(self.indifferent)
+        bad = [a for a in indifferent if a not in ATTRIBUTES or a in priorities or indifferent.count(a) > 1]
+        if bad:
+            raise PreferenceError(f"indifferent {list(indifferent)}: {bad[0]!r} is unknown, repeated or also a priority")
+        if len(indifferent) == len(ATTRIBUTES):
+            raise PreferenceError("a preference vector cannot be indifferent to every attribute; use no vector (the generic model)")
         object.__setattr__(self, "priorities", priorities)
+        object.__setattr__(self, "indifferent", indifferent)
 
     @property
     def values(self) -> tuple[str, str, str, str]:
@@ -126,8 +140,10 @@ class PreferenceVector:
 
     @property
     def weights(self) -> np.ndarray:
-        """(4,) float64 per-attribute weights: PRIORITY_WEIGHT for prioritised attributes, else BASE_WEIGHT."""
-        return np.array([PRIORITY_WEIGHT if a in self.priorities else BASE_WEIGHT for a in ATTRIBUTES])
+        """(4,) float64 per-attribute weights: PRIORITY_WEIGHT for prioritised attributes,
+        INDIFFERENT_WEIGHT for indifferent ones, else BASE_WEIGHT."""
+        return np.array([PRIORITY_WEIGHT if a in self.priorities else INDIFFERENT_WEIGHT if a in self.indifferent else BASE_WEIGHT
+                         for a in ATTRIBUTES])
 
     @property
     def element_weights(self) -> np.ndarray:
@@ -139,7 +155,10 @@ class PreferenceVector:
         return encode_codes(self.codes)
 
     def to_dict(self) -> dict[str, Any]:
-        return {**{a: v for a, v in zip(ATTRIBUTES, self.values)}, "priorities": list(self.priorities)}
+        data: dict[str, Any] = {**{a: v for a, v in zip(ATTRIBUTES, self.values)}, "priorities": list(self.priorities)}
+        if self.indifferent:  # only then, so that every vector without it keeps its old form
+            data["indifferent"] = list(self.indifferent)
+        return data
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "PreferenceVector":
@@ -149,13 +168,14 @@ class PreferenceVector:
         missing = [a for a in ATTRIBUTES if a not in data]
         if missing:
             raise PreferenceError(f"preference vector lacks {', '.join(missing)} (needs {', '.join(ATTRIBUTES)})")
-        unknown = sorted(set(data) - set(ATTRIBUTES) - {"priorities"})
+        unknown = sorted(set(data) - set(ATTRIBUTES) - {"priorities", "indifferent"})
         if unknown:
-            raise PreferenceError(f"preference vector has unknown keys {unknown}; allowed: {', '.join(ATTRIBUTES)}, priorities")
-        priorities = data.get("priorities", ())
-        if not isinstance(priorities, (list, tuple)):
-            raise PreferenceError(f"priorities must be a list of attribute names, got {priorities!r}")
-        return cls(**{a: data[a] for a in ATTRIBUTES}, priorities=tuple(priorities))
+            raise PreferenceError(f"preference vector has unknown keys {unknown}; allowed: {', '.join(ATTRIBUTES)}, priorities, indifferent")
+        lists = {key: data.get(key, ()) for key in ("priorities", "indifferent")}
+        for key, value in lists.items():
+            if not isinstance(value, (list, tuple)):
+                raise PreferenceError(f"{key} must be a list of attribute names, got {value!r}")
+        return cls(**{a: data[a] for a in ATTRIBUTES}, priorities=tuple(lists["priorities"]), indifferent=tuple(lists["indifferent"]))
 
 
 # The paper's two driver preference models (Sec. V-B), both prioritising road type and lanes.

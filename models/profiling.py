@@ -1,4 +1,13 @@
-"""Preference identifier: a driver's preference vector p from their labelled edge traversals.
+"""Driver profiles: the preference vector p from a history, by one of two named methods.
+
+``ProfilingConfig.method`` picks the answer: ``"route-choice"`` (the default) fits the weights of a
+path-size logit to the routes the driver chose against their alternatives (models/route_choice.py,
+docs/trajectories.md §4b); ``"normal-share"`` is the paper's rule, below, and always runs too: its
+answer is kept beside the other in ``DriverProfile.baseline``, and its counts serve the live
+behaviour estimator. Both come out of :func:`profile_driver`, which the CLI and the service's
+trajectory upload call (through :func:`profile_trajectory_file`).
+
+**The paper's rule (normal-driving shares)**: the preference vector from labelled edge traversals.
 
 Each traversal is joined with the edge's road environment vector h at that time: road type,
 lanes and complexity from the network, and traffic (low/high) from occupancy. Traffic comes from,
@@ -77,12 +86,19 @@ from typing import Any
 import numpy as np
 
 from models.behaviour import BehaviourThresholds, Traversals, classify_traversals
+from models.errors import UnreachableError
 from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector, static_attribute_codes
+from models.route_choice import (
+    NO_PREFERENCE, UNKNOWN, AlternativesFn, ConditionsLookup, RouteChoiceConfig, build_choices, fit_route_choice,
+    trips_from_traversals,
+)
 from models.trajectory import ParseReport, TrajectoryRecords, read_trajectories
 
-UNKNOWN = "unknown"
 TRAFFIC_AT: tuple[str, ...] = ("entry", "mean")
+ROUTE_CHOICE = "route-choice"
+NORMAL_SHARE = "normal-share"
+METHODS: tuple[str, ...] = (ROUTE_CHOICE, NORMAL_SHARE)
 
 #: ``(edge indices, timestamps in s) -> traffic class per pair``: strings "low"/"high"/"unknown",
 #: booleans (True = high), or integer codes (0 low, 1 high, -1 unknown).
@@ -117,8 +133,14 @@ class ProfilingConfig:
     empty: every attribute uses the marginal rule."""
     min_stratum_traversals: int = 3
     """A map stratum counts for a stratified comparison when both values have this many traversals in it."""
+    method: str = ROUTE_CHOICE
+    """Which method's answer the profile gives: "route-choice" or "normal-share" (module docstring)."""
+    route_choice: RouteChoiceConfig = field(default_factory=RouteChoiceConfig)
+    """Settings of the route-choice method."""
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
         if self.traffic_at not in TRAFFIC_AT:
             raise ValueError(f"traffic_at must be one of {', '.join(TRAFFIC_AT)}; got {self.traffic_at!r}")
         unknown = [a for a in self.stratified_attributes if a not in ATTRIBUTES[3:]]
@@ -183,10 +205,13 @@ def _map_strata(attribute_codes: np.ndarray) -> np.ndarray:
 class DriverProfile:
     """A driver's identified preference vector with the evidence behind it.
 
-    ``preferences`` maps each of ``ATTRIBUTES`` to a vocabulary value or ``"unknown"``;
-    ``confidence`` is in [0, 1] (see the module docstring); ``counts[attribute][value]`` holds
-    ``{"traversals": n, "normal": k}``; ``reasons`` says why an attribute is unknown;
-    ``constrained_traversals_skipped`` counts the queued traversals left out as no evidence.
+    ``preferences`` maps each of ``ATTRIBUTES`` to a vocabulary value, ``"unknown"`` or (route
+    choice only) ``"none"``, no preference; ``confidence`` is in [0, 1]; ``counts[attribute][value]``
+    holds ``{"traversals": n, "normal": k}`` of the normal-share rule; ``reasons`` says why an
+    attribute is unknown; ``constrained_traversals_skipped`` counts the queued traversals left out
+    as no evidence. ``method`` names the method behind ``preferences`` and ``trips`` the choices
+    it rests on (route choice); ``baseline`` holds the other method's answer when both ran, and
+    ``route_choice`` the fit (weights, willingness, trips per attribute, trips left out).
     """
 
     preferences: dict[str, str]
@@ -201,6 +226,10 @@ class DriverProfile:
     hours: float = 0.0
     short_traversals_skipped: int = 0
     constrained_traversals_skipped: int = 0
+    method: str = NORMAL_SHARE
+    trips: int = 0
+    baseline: dict[str, Any] | None = None
+    route_choice: dict[str, Any] | None = None
 
     @property
     def is_complete(self) -> bool:
@@ -211,17 +240,26 @@ class DriverProfile:
 
         Unknown attributes take ``fallback``'s value when one is given (e.g. the generic model's
         environment vector); with no fallback, an incomplete profile gives None, so the caller
-        falls back to the generic model rather than acting on a guess.
+        falls back to the generic model rather than acting on a guess. "No preference" attributes
+        become ``indifferent`` (weight 0, so their value, the fallback's or the vocabulary's first,
+        does not count); a driver indifferent to everything gives None (the generic model).
         """
         values: dict[str, str] = {}
+        indifferent = tuple(a for a in ATTRIBUTES if self.preferences.get(a) == NO_PREFERENCE)
+        if len(indifferent) == len(ATTRIBUTES):
+            return None
         for attribute in ATTRIBUTES:
             value = self.preferences.get(attribute, UNKNOWN)
-            if value == UNKNOWN:
+            if value in (UNKNOWN, NO_PREFERENCE):
                 if fallback is None:
-                    return None
-                value = getattr(fallback, attribute) if isinstance(fallback, PreferenceVector) else fallback[attribute]
+                    if value == UNKNOWN:
+                        return None
+                    value = VOCABULARY[attribute][0]
+                else:
+                    value = getattr(fallback, attribute) if isinstance(fallback, PreferenceVector) else fallback[attribute]
             values[attribute] = value
-        return PreferenceVector(**values, priorities=self.priorities)
+        priorities = tuple(a for a in self.priorities if a not in indifferent)
+        return PreferenceVector(**values, priorities=priorities, indifferent=indifferent)
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)
@@ -237,11 +275,14 @@ class DriverProfile:
     def describe(self) -> str:
         """One line per attribute, for the CLI."""
         queued = f" ({self.constrained_traversals_skipped} queued ones not counted)" if self.constrained_traversals_skipped else ""
-        lines = [f"{self.traversals} traversals{queued}, {self.normal_share:.0%} normal, {self.hours:.2f} h of driving"]
+        lines = [f"{self.traversals} traversals{queued}, {self.normal_share:.0%} normal, {self.hours:.2f} h of driving",
+                 f"method {self.method}" + (f", from {self.trips} trips with alternatives" if self.method == ROUTE_CHOICE else "")]
+        baseline = (self.baseline or {}).get("preferences", {})
         for attribute in ATTRIBUTES:
             value = self.preferences.get(attribute, UNKNOWN)
             why = f" ({self.reasons[attribute]})" if attribute in self.reasons else ""
-            lines.append(f"{attribute:<11} {value:<9} confidence {self.confidence.get(attribute, 0.0):.2f}{why}")
+            beside = f"  [{self.baseline['method']}: {baseline[attribute]}]" if attribute in baseline else ""  # type: ignore[index]
+            lines.append(f"{attribute:<11} {value:<9} confidence {self.confidence.get(attribute, 0.0):.2f}{why}{beside}")
         return "\n".join(lines)
 
 
@@ -249,16 +290,27 @@ class OccupancyLog:
     """Traffic lookup from a log of occupancy: ``occupancy[i, e]`` (0-1) held from ``times[i]`` on.
 
     A traversal takes the latest log row at or before its time; before the first row it is unknown.
+    ``travel_time`` (same shape, s), when given, times the alternatives of the route-choice method
+    (:meth:`travel_time_at`); without it they take free-flow times.
     """
 
-    def __init__(self, times: np.ndarray, occupancy: np.ndarray, high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY) -> None:
+    def __init__(self, times: np.ndarray, occupancy: np.ndarray, high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY,
+                 travel_time: np.ndarray | None = None) -> None:
         self.times = np.asarray(times, dtype=np.float64)
         self.occupancy = np.asarray(occupancy, dtype=np.float32)
         if self.occupancy.ndim != 2 or self.occupancy.shape[0] != len(self.times):
             raise ValueError(f"occupancy must be (len(times), edges), got {self.occupancy.shape} for {len(self.times)} times")
         if len(self.times) > 1 and (np.diff(self.times) <= 0).any():
             raise ValueError("occupancy log times must increase")
+        if travel_time is not None and np.shape(travel_time) != self.occupancy.shape:
+            raise ValueError(f"travel_time must have the occupancy's shape {self.occupancy.shape}, got {np.shape(travel_time)}")
+        self.travel_time = None if travel_time is None else np.asarray(travel_time, dtype=np.float32)
         self.high_occupancy = high_occupancy
+
+    def travel_time_at(self, time_s: float) -> np.ndarray | None:
+        """(E,) travel times of the log row held at ``time_s``; None without a travel-time log or before it."""
+        row = int(np.searchsorted(self.times, time_s, side="right")) - 1
+        return None if self.travel_time is None or row < 0 else self.travel_time[row].astype(np.float64)
 
     def __call__(self, edges: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
         row = np.searchsorted(self.times, np.asarray(timestamps, dtype=np.float64), side="right") - 1
@@ -392,6 +444,40 @@ def identify_preferences(attribute_codes: np.ndarray, aggressive: np.ndarray, co
     )
 
 
+def route_conditions(network: RoadNetwork, traffic: TrafficLookup | None) -> ConditionsLookup | None:
+    """The route-choice method's conditions at a trip's start: travel times (an ``OccupancyLog``'s,
+    else free flow) and every edge's traffic class from ``traffic``; None without a traffic source."""
+    if traffic is None:
+        return None
+    edges = np.arange(network.num_edges)
+    free_flow = network.free_flow_time.astype(np.float64)
+
+    def lookup(time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        codes = _traffic_codes(traffic(edges, np.full(len(edges), time_s)), len(edges))
+        times = traffic.travel_time_at(time_s) if isinstance(traffic, OccupancyLog) else None
+        return (free_flow if times is None else times), codes
+
+    return lookup
+
+
+def candidate_alternatives(network: RoadNetwork, k: int) -> AlternativesFn:
+    """Alternatives as the planner makes them: ``models.paths`` K candidates under the given times."""
+    from models.paths import CandidateGenerator  # scipy's csgraph; only the route-choice method needs it
+    from models.snapshot import Snapshot
+
+    generator = CandidateGenerator(network)
+    base = Snapshot.free_flow(network)
+
+    def alternatives(source: int, destination: int, edge_time: np.ndarray) -> list[np.ndarray]:
+        base.travel_time = np.asarray(edge_time, np.float32)
+        try:
+            return [path.edges for path in generator.candidates(source, destination, base, k)]
+        except UnreachableError:
+            return []
+
+    return alternatives
+
+
 def profile_driver(
     records: TrajectoryRecords,
     network: RoadNetwork,
@@ -399,8 +485,14 @@ def profile_driver(
     *,
     thresholds: BehaviourThresholds = BehaviourThresholds(),
     config: ProfilingConfig = ProfilingConfig(),
+    alternatives: AlternativesFn | None = None,
 ) -> DriverProfile:
-    """Classify every traversal of matched records and identify the driver's preference vector."""
+    """Classify every traversal of matched records and identify the driver's preference vector.
+
+    The normal-share rule always runs (its counts serve the live estimator); with
+    ``config.method == "route-choice"`` the route-choice fit gives the answer and the rule's answer
+    goes to ``baseline``. ``alternatives`` replaces the K-candidate generator (tests).
+    """
     traversals = classify_traversals(records, network, thresholds)
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
@@ -411,6 +503,26 @@ def profile_driver(
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
     profile.short_traversals_skipped = int((~long_enough).sum())
     profile.constrained_traversals_skipped = int(constrained.sum())
+    if config.method == NORMAL_SHARE:
+        return profile
+    settings = config.route_choice
+    trips, skipped = trips_from_traversals(traversals.edge, traversals.time_start, traversals.time_end,
+                                           records.trip[traversals.start], network, settings)
+    choices = build_choices(trips, network, alternatives or candidate_alternatives(network, settings.k),
+                            route_conditions(network, traffic))
+    choices.skipped.update(skipped)
+    fit = fit_route_choice(choices, settings)
+    if traffic is None:
+        fit.preferences["traffic"], fit.confidence["traffic"] = UNKNOWN, 0.0
+        fit.reasons["traffic"] = "no traffic source for the alternatives (give an occupancy log)"
+    profile.baseline = {"method": NORMAL_SHARE, "preferences": profile.preferences, "confidence": profile.confidence,
+                        "reasons": profile.reasons, "priorities": list(profile.priorities)}
+    profile.preferences, profile.confidence, profile.reasons = fit.preferences, fit.confidence, fit.reasons
+    profile.priorities = fit.priorities
+    profile.method, profile.trips = ROUTE_CHOICE, fit.trips
+    profile.route_choice = {"coefficients": fit.coefficients, "willingness": fit.willingness,
+                            "informative_trips": fit.informative_trips, "trips_left_out": fit.skipped_trips,
+                            "log_likelihood": round(fit.log_likelihood, 4), "null_log_likelihood": round(fit.null_log_likelihood, 4)}
     return profile
 
 

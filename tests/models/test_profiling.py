@@ -13,6 +13,7 @@ from models.behaviour import classify_traversals
 from models.network import RoadNetwork
 from models.preferences import VOCABULARY, PreferenceVector
 from models.profiling import (
+    NORMAL_SHARE,
     UNKNOWN,
     DriverProfile,
     OccupancyLog,
@@ -27,6 +28,8 @@ from models.profiling import (
 )
 from models.trajectory import TrajectoryRecords, write_trajectories
 
+# The constructed histories have no route choice (one chain of edges): they test the paper's rule.
+BASELINE = ProfilingConfig(method=NORMAL_SHARE)
 PREFERRED = {"road_type": "straight", "lanes": "two", "complexity": "simple", "traffic": "low"}
 SAMPLES = 20
 
@@ -148,7 +151,7 @@ def test_stratified_attribute_without_a_shared_stratum_is_unknown() -> None:
 def test_constructed_history_recovers_the_known_vector() -> None:
     net = combo_network()
     records, log = constructed_history(net)
-    profile = profile_driver(records, net, log)
+    profile = profile_driver(records, net, log, config=BASELINE)
     assert profile.preferences == PREFERRED
     assert all(c > 0.99 for c in profile.confidence.values())
     assert profile.traversals == 72 and profile.records == 72 * SAMPLES
@@ -167,11 +170,11 @@ def test_constructed_history_recovers_the_known_vector() -> None:
 def test_traffic_from_the_occupancy_column_and_from_string_lookups() -> None:
     net = combo_network()
     records, log = constructed_history(net)
-    assert profile_driver(records, net).preferences == PREFERRED  # occupancy column, 0.3 boundary
+    assert profile_driver(records, net, config=BASELINE).preferences == PREFERRED  # occupancy column, 0.3 boundary
     as_strings = lambda edges, times: np.where(log(edges, times) == 1, "high", "low")  # noqa: E731
-    assert profile_driver(records, net, as_strings).preferences == PREFERRED
+    assert profile_driver(records, net, as_strings, config=BASELINE).preferences == PREFERRED
     with pytest.raises(ValueError, match="OccupancyLog"):
-        profile_driver(records, net, lambda edges, times: np.full(len(edges), 0.5))
+        profile_driver(records, net, lambda edges, times: np.full(len(edges), 0.5), config=BASELINE)
 
 
 def test_traffic_is_the_occupancy_the_driver_entered() -> None:
@@ -219,10 +222,10 @@ def test_queued_traversals_are_not_evidence_for_high_traffic() -> None:
     net = combo_network()
     records, _ = constructed_history(net)
     history = TrajectoryRecords.concatenate([records, queued_traversals(net, 5, records.timestamp[-1] + 10.0)])
-    naive = profile_driver(history, net, config=ProfilingConfig(count_constrained=True))
+    naive = profile_driver(history, net, config=ProfilingConfig(count_constrained=True, method=NORMAL_SHARE))
     assert naive.counts["traffic"]["high"] == {"traversals": 96, "normal": 63}
     assert naive.preferences["traffic"] == "high"
-    profile = profile_driver(history, net)
+    profile = profile_driver(history, net, config=BASELINE)
     assert profile.preferences == PREFERRED
     assert profile.constrained_traversals_skipped == 60 and profile.traversals == 72
     assert profile.counts["traffic"]["high"] == {"traversals": 36, "normal": 3}
@@ -233,7 +236,7 @@ def test_no_occupancy_at_all_leaves_traffic_unknown() -> None:
     net = combo_network()
     records, _ = constructed_history(net)
     records.occupancy[:] = np.nan
-    profile = profile_driver(records, net)
+    profile = profile_driver(records, net, config=BASELINE)
     assert profile.preferences["traffic"] == UNKNOWN and "only 0 traversals" in profile.reasons["traffic"]
     assert profile.preferences["road_type"] == "straight"
     assert profile.to_preference_vector() is None
@@ -269,7 +272,7 @@ def test_thin_history_is_unknown_everywhere() -> None:
     net = combo_network()
     records, log = constructed_history(net)
     short = records.take(np.arange(10 * SAMPLES))
-    profile = profile_driver(short, net, log)
+    profile = profile_driver(short, net, log, config=BASELINE)
     assert set(profile.preferences.values()) == {UNKNOWN}
     assert all("only 10 traversals" in profile.reasons[a] for a in profile.preferences)
 
@@ -277,7 +280,7 @@ def test_thin_history_is_unknown_everywhere() -> None:
 def test_short_traversals_are_skipped() -> None:
     net = combo_network()
     records, log = constructed_history(net)
-    profile = profile_driver(records, net, log, config=ProfilingConfig(min_traversal_samples=SAMPLES + 1))
+    profile = profile_driver(records, net, log, config=ProfilingConfig(min_traversal_samples=SAMPLES + 1, method=NORMAL_SHARE))
     assert profile.traversals == 0 and profile.short_traversals_skipped == 72
 
 
@@ -285,7 +288,7 @@ def test_profile_round_trips_through_json_and_the_file_api(tmp_path: Path) -> No
     net = combo_network()
     records, log = constructed_history(net)
     path = write_trajectories(tmp_path / "driver.csv", records, net)
-    profile, report = profile_trajectory_file(path, net, log)
+    profile, report = profile_trajectory_file(path, net, log, config=BASELINE)
     assert report.bad_count == 0 and profile.preferences == PREFERRED
     again = DriverProfile.from_dict(json.loads(json.dumps(profile.to_dict())))
     assert again == profile
