@@ -373,6 +373,9 @@ class _Run:
         if libsumo.lane.getLength(lane) - position <= speed * self.dt:
             self.apply_mode(driver, index + 1)
 
+    def after_step(self, now: float) -> None:
+        """Called once per step before the drivers are sampled (a subclass may log the network)."""
+
     def drive(self, seconds: float) -> None:
         for driver in self.drivers:
             self.start_trip(driver)
@@ -380,6 +383,7 @@ class _Run:
         for _ in range(steps):
             self.sim.step(self.dt)
             now = float(libsumo.simulation.getTime())
+            self.after_step(now)
             arrived = set(libsumo.simulation.getArrivedIDList())
             departed = set(libsumo.simulation.getDepartedIDList())
             teleported = set(libsumo.simulation.getEndingTeleportIDList())
@@ -405,6 +409,69 @@ class _Run:
             driver.vehicle = None
 
 
+def check_fleet_settings(scenario: Scenario, drivers: int, hours: float, config: SyntheticDriverConfig) -> None:
+    """SyntheticDriverError unless there is at least one driver, a positive time and known periods."""
+    if drivers < 1:
+        raise SyntheticDriverError(f"--drivers must be at least 1, got {drivers}")
+    if not (hours > 0 and math.isfinite(hours)):
+        raise SyntheticDriverError(f"--hours must be a positive number of hours per driver, got {hours}")
+    unknown = [p for p in config.periods if p not in scenario.meta["periods"]]
+    if unknown or not config.periods:
+        raise SyntheticDriverError(f"periods {unknown or '(none)'} are not in scenario {scenario.root}; "
+                                   f"it has {', '.join(scenario.meta['periods'])}")
+
+
+RunFactory = Callable[[Simulation, Sequence[_Driver], float, SyntheticDriverConfig], "_Run"]
+
+
+def drive_periods(
+    scenario: Scenario,
+    fleet: Sequence[_Driver],
+    hours: float,
+    seed: int,
+    config: SyntheticDriverConfig,
+    *,
+    progress: Callable[[str], None] | None = None,
+    make_run: RunFactory | None = None,
+    extra_files: Sequence[Path] = (),
+) -> None:
+    """Drive ``fleet`` for ``hours`` each over ``config.periods`` in turn (one SUMO run per period
+    and day); ``make_run`` builds each run's driving loop (default: :class:`_Run` with one shared
+    vehicle type), ``extra_files`` are additional files loaded beside the period's demand."""
+    remaining = hours * 3600.0
+    run = 0
+    while remaining > 1e-6:
+        period = config.periods[run % len(config.periods)]
+        day = run // len(config.periods)
+        demand = [*scenario.demand_files(period), *extra_files]
+        simulation = Simulation(scenario, period, step_length=config.step_length_s, seed=seed * 1000 + run, demand_files=demand)
+        available = simulation.end_time - scenario.reference_time(period)
+        seconds = min(remaining, config.max_hours_per_run * 3600.0, available)
+        if seconds < config.step_length_s:
+            raise SyntheticDriverError(f"period {period} of {scenario.root} has no time left after its warm-up")
+        if progress:
+            progress(f"day {day} {period}: {len(fleet)} drivers x {seconds / 3600:.2f} h")
+        with simulation:
+            warmup = scenario.reference_time(period) - simulation.begin_time
+            if warmup >= simulation.step_length:
+                simulation.step(round(warmup / simulation.step_length) * simulation.step_length)
+            start_time = simulation.sim_time
+            if make_run is None:
+                type_id = "edgeroute_synthetic_driver"
+                libsumo.vehicletype.copy("DEFAULT_VEHTYPE", type_id)
+                libsumo.vehicletype.setLength(type_id, config.vehicle_length_m)
+                run_state = _Run(simulation, fleet, day * SECONDS_PER_DAY, type_id, config)
+            else:
+                run_state = make_run(simulation, fleet, day * SECONDS_PER_DAY, config)
+            run_state.drive(seconds)
+            for driver in fleet:
+                driver.periods_driven.append({"day": day, "period": period, "start": day * SECONDS_PER_DAY + start_time,
+                                              "seconds": seconds, "sumo_seed": simulation.seed,
+                                              "teleports": run_state.teleports_of.get(driver.driver_id, 0)})
+        remaining -= seconds
+        run += 1
+
+
 def simulate_drivers(
     scenario: Scenario,
     drivers: int,
@@ -420,48 +487,14 @@ def simulate_drivers(
     preference vector and all its random choices; SUMO's seed of each period run is derived from
     ``seed`` too, so the same arguments give the same histories.
     """
-    if drivers < 1:
-        raise SyntheticDriverError(f"--drivers must be at least 1, got {drivers}")
-    if not (hours > 0 and math.isfinite(hours)):
-        raise SyntheticDriverError(f"--hours must be a positive number of hours per driver, got {hours}")
-    unknown = [p for p in config.periods if p not in scenario.meta["periods"]]
-    if unknown or not config.periods:
-        raise SyntheticDriverError(f"periods {unknown or '(none)'} are not in scenario {scenario.root}; "
-                                   f"it has {', '.join(scenario.meta['periods'])}")
+    check_fleet_settings(scenario, drivers, hours, config)
     root = np.random.SeedSequence(seed)
     driver_seeds = [int(s.generate_state(1)[0]) for s in root.spawn(drivers)]
     fleet = []
     for i, driver_seed in enumerate(driver_seeds):
         preferences = random_preferences(np.random.default_rng(driver_seed))
         fleet.append(_Driver(f"driver{i:02d}", driver_seed, preferences, config))
-    remaining = hours * 3600.0
-    run = 0
-    while remaining > 1e-6:
-        period = config.periods[run % len(config.periods)]
-        day = run // len(config.periods)
-        simulation = Simulation(scenario, period, step_length=config.step_length_s, seed=seed * 1000 + run)
-        available = simulation.end_time - scenario.reference_time(period)
-        seconds = min(remaining, config.max_hours_per_run * 3600.0, available)
-        if seconds < config.step_length_s:
-            raise SyntheticDriverError(f"period {period} of {scenario.root} has no time left after its warm-up")
-        if progress:
-            progress(f"day {day} {period}: {len(fleet)} drivers x {seconds / 3600:.2f} h")
-        with simulation:
-            type_id = "edgeroute_synthetic_driver"
-            libsumo.vehicletype.copy("DEFAULT_VEHTYPE", type_id)
-            libsumo.vehicletype.setLength(type_id, config.vehicle_length_m)
-            warmup = scenario.reference_time(period) - simulation.begin_time
-            if warmup >= simulation.step_length:
-                simulation.step(round(warmup / simulation.step_length) * simulation.step_length)
-            start_time = simulation.sim_time
-            run_state = _Run(simulation, fleet, day * SECONDS_PER_DAY, type_id, config)
-            run_state.drive(seconds)
-            for driver in fleet:
-                driver.periods_driven.append({"day": day, "period": period, "start": day * SECONDS_PER_DAY + start_time,
-                                              "seconds": seconds, "sumo_seed": simulation.seed,
-                                              "teleports": run_state.teleports_of.get(driver.driver_id, 0)})
-        remaining -= seconds
-        run += 1
+    drive_periods(scenario, fleet, hours, seed, config, progress=progress)
     return [driver.history() for driver in fleet]
 
 

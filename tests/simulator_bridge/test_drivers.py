@@ -13,7 +13,7 @@ import pytest
 
 from models.behaviour import BehaviourThresholds, classify_traversals
 from models.preferences import ATTRIBUTES, VOCABULARY
-from models.profiling import UNKNOWN, profile_trajectory_file
+from models.profiling import NORMAL_SHARE, UNKNOWN, ProfilingConfig, profile_trajectory_file
 from models.trajectory import read_trajectories
 from service.cli import main
 from simulator_bridge.drivers import (
@@ -123,7 +123,9 @@ def test_history_round_trips_to_the_hidden_preferences(simulated: Path, network)
     correct_labels = total_labels = 0
     for i in range(DRIVERS):
         truth = load_truth(simulated / f"driver{i:02d}.truth.json")
-        profile, _ = profile_trajectory_file(simulated / f"driver{i:02d}.csv", network)
+        # These drivers show their preference in how they drive, not where (SUMO routes them by
+        # time): the paper's normal-share rule is what can recover it.
+        profile, _ = profile_trajectory_file(simulated / f"driver{i:02d}.csv", network, config=ProfilingConfig(method=NORMAL_SHARE))
         for attribute in MAP_ATTRIBUTES:
             if profile.preferences[attribute] != UNKNOWN and profile.confidence[attribute] >= STRONG_CONFIDENCE:
                 strong += 1
