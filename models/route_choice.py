@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.network import RoadNetwork
+from models.paths import QUEUE_DISCHARGE_SPEED_MPS
 from models.preferences import ATTRIBUTES, VOCABULARY, static_attribute_codes
 
 UNKNOWN = "unknown"
@@ -246,11 +247,16 @@ class ChoiceData:
 
 def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: AlternativesFn,
                   conditions: ConditionsLookup | None = None) -> ChoiceData:
-    """One choice set per trip: the alternatives under that time's conditions plus the driven route.
+    """One choice set per trip: the driven route and the alternatives under that time's conditions
+    (each the trip's first edge, a path of ``alternatives`` between that edge's end and the last
+    edge's start, and the last edge; an alternative that makes a forbidden turn or repeats an edge is dropped).
 
-    Without ``conditions`` every edge takes its free-flow time and traffic is unknown.
+    Without ``conditions`` every edge takes its free-flow time and traffic is unknown. Travel
+    times are capped at length / ``QUEUE_DISCHARGE_SPEED_MPS`` as the planner caps them: a queue
+    at a red light reads as length / ~0 m/s but discharges within a cycle.
     """
     static = static_attribute_codes(network)
+    cap = network.length / QUEUE_DISCHARGE_SPEED_MPS
     rows, chosen = [], []
     skipped = {"no_alternative": 0}
     for trip in trips:
@@ -258,13 +264,19 @@ def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: Alterna
             edge_time, traffic = network.free_flow_time.astype(np.float64), np.full(network.num_edges, -1, np.int8)
         else:
             edge_time, traffic = conditions(trip.time_start)
-        edge_time = np.maximum(np.asarray(edge_time, np.float64), 1e-3)
-        source, destination = int(network.edge_from[trip.edges[0]]), int(network.edge_to[trip.edges[-1]])
+        edge_time = np.clip(np.asarray(edge_time, np.float64), 1e-3, cap)
+        # The trip starts on its first edge and ends on its last whatever the route: the choice
+        # is what lies between, so every alternative is first edge + a path + last edge.
+        first, last = trip.edges[0], trip.edges[-1]
+        source, destination = int(network.edge_to[first]), int(network.edge_from[last])
         routes = [trip.edges]
         if source != destination:
-            for route in alternatives(source, destination, edge_time):
+            for middle in alternatives(source, destination, edge_time):
+                route = np.concatenate([[first], np.asarray(middle, np.int32), [last]]).astype(np.int32)
+                if not network.turns_allowed(route[:-1], route[1:]).all() or len(set(route.tolist())) < len(route):
+                    continue
                 if not any(len(route) == len(r) and np.array_equal(route, r) for r in routes):
-                    routes.append(np.asarray(route, np.int32))
+                    routes.append(route)
         if len(routes) < 2:
             skipped["no_alternative"] += 1
             continue

@@ -86,7 +86,7 @@ def ladder_network(segments: int = 8, seed: int = 3) -> RoadNetwork:
 
 
 def ladder_alternatives(network: RoadNetwork):
-    """Four routes between junctions a < b: all straight, all curved, and the two alternations."""
+    """Four paths between junctions a < b: all straight, all curved, and the two alternations."""
     def alternatives(source: int, destination: int, edge_time: np.ndarray) -> list[np.ndarray]:
         segments = np.arange(source, destination)
         return [2 * segments + pattern for pattern in (0, 1, segments % 2, 1 - segments % 2)]
@@ -94,14 +94,18 @@ def ladder_alternatives(network: RoadNetwork):
 
 
 def ladder_history(network: RoadNetwork, curved_weight: float, trips: int, seed: int) -> TrajectoryRecords:
-    """A driver choosing among the ladder's routes by a logit: 30 / log-time, ``curved_weight`` per curved share."""
+    """A driver choosing among the ladder's routes by a logit: 30 / log-time, ``curved_weight`` per curved share.
+
+    Each trip starts on a random edge of segment a and ends on one of segment b - 1; between them
+    it takes one of ``ladder_alternatives``' four paths, which is what the profiler compares."""
     rng = np.random.default_rng(seed)
-    choose = ladder_alternatives(network)
+    middles = ladder_alternatives(network)
     edges, trip_index = [], []
     for t in range(trips):
         a = int(rng.integers(0, 4))
         b = int(rng.integers(a + 3, network.num_junctions))
-        routes = choose(a, b, network.free_flow_time)
+        first, last = 2 * a + int(rng.integers(2)), 2 * (b - 1) + int(rng.integers(2))
+        routes = [np.concatenate([[first], middle, [last]]) for middle in middles(a + 1, b - 1, network.free_flow_time)]
         times = np.array([network.free_flow_time[r].sum() for r in routes])
         curved = np.array([network.free_flow_time[r][network.road_type[r] == 1].sum() for r in routes]) / times
         utility = -30.0 * np.log(times / times.min()) + curved_weight * curved + rng.gumbel(size=len(routes))
