@@ -86,7 +86,7 @@ from typing import Any
 import numpy as np
 
 from models.behaviour import BehaviourThresholds, Traversals, classify_traversals
-from models.errors import UnreachableError
+from models.errors import TrajectoryError, UnreachableError
 from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, TRAFFIC_HIGH_OCCUPANCY, VOCABULARY, PreferenceVector, static_attribute_codes
 from models.route_choice import (
@@ -137,8 +137,12 @@ class ProfilingConfig:
     """Which method's answer the profile gives: "route-choice" or "normal-share" (module docstring)."""
     route_choice: RouteChoiceConfig = field(default_factory=RouteChoiceConfig)
     """Settings of the route-choice method."""
+    min_usable_share: float = 0.5
+    """A file with fewer usable rows than this share of its rows is refused (the report lists bad lines)."""
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.min_usable_share <= 1.0:
+            raise ValueError(f"min_usable_share must be in 0..1, got {self.min_usable_share}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {', '.join(METHODS)}; got {self.method!r}")
         if self.traffic_at not in TRAFFIC_AT:
@@ -526,6 +530,14 @@ def profile_driver(
     return profile
 
 
+def check_usable_share(report: ParseReport, min_share: float) -> None:
+    """TrajectoryError, with the first bad lines, when under ``min_share`` of the file's rows are usable."""
+    share = report.usable_rows / report.total_rows if report.total_rows else 0.0
+    if share < min_share:
+        raise TrajectoryError(f"only {share:.2%} of the rows are usable, fewer than the {min_share:.0%} required; "
+                              f"fix the file or lower the share ({report.summary()})")
+
+
 def profile_trajectory_file(
     path: str | Path,
     network: RoadNetwork,
@@ -534,6 +546,9 @@ def profile_trajectory_file(
     thresholds: BehaviourThresholds = BehaviourThresholds(),
     config: ProfilingConfig = ProfilingConfig(),
 ) -> tuple[DriverProfile, ParseReport]:
-    """Read, map-match and profile one driver's trajectory file (what the CLI and service call)."""
+    """Read, map-match and profile one driver's trajectory file (what the CLI and service call).
+
+    Raises TrajectoryError when under ``config.min_usable_share`` of the rows are usable."""
     records, report = read_trajectories(path, network)
+    check_usable_share(report, config.min_usable_share)
     return profile_driver(records, network, traffic, thresholds=thresholds, config=config), report

@@ -7,6 +7,8 @@
 ``<out>/<driver>.truth.json`` (the hidden preference vector, behaviour model and per-traversal
 modes). ``profile`` prints the preference vector p identified from one history, with per-attribute
 confidence, using ``models.profiling.profile_trajectory_file`` (the function the service calls).
+It exits 2, listing bad lines, when fewer than ``--min-usable-share`` of the rows are usable. The
+CLI imports this module alone for ``drivers`` commands, so profiling starts without torch.
 """
 
 from __future__ import annotations
@@ -36,6 +38,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     profile.add_argument("--trajectories", type=Path, required=True, metavar="FILE", help="CSV or JSON Lines history")
     profile.add_argument("--scenario", type=Path, required=True, metavar="DIR", help="scenario folder whose network the history drove")
     profile.add_argument("--json", action="store_true", help="print the profile and parse report as JSON")
+    profile.add_argument("--method", choices=("route-choice", "normal-share"), default="route-choice",
+                         help="which method's answer the profile gives (default route-choice; the other is shown beside it)")
+    profile.add_argument("--min-usable-share", type=float, default=0.5, metavar="S",
+                         help="refuse a file with fewer usable rows than this share (default 0.5)")
     profile.set_defaults(handler=run_profile)
 
 
@@ -62,13 +68,16 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def run_profile(args: argparse.Namespace) -> int:
-    from models.profiling import profile_trajectory_file
+    from models.profiling import ProfilingConfig, profile_trajectory_file
     from simulator_bridge.scenario import Scenario
 
+    if not 0.0 <= args.min_usable_share <= 1.0:
+        raise EdgerouteError(f"--min-usable-share must be a share between 0 and 1, got {args.min_usable_share}")
+    config = ProfilingConfig(method=args.method, min_usable_share=args.min_usable_share)
     scenario = Scenario.load(args.scenario)
     network = scenario.network
     try:
-        profile, report = profile_trajectory_file(args.trajectories, network)
+        profile, report = profile_trajectory_file(args.trajectories, network, config=config)
     except IsADirectoryError:
         raise EdgerouteError(f"--trajectories {args.trajectories} is a folder; give one driver's CSV or JSON Lines file") from None
     if args.json:

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -197,6 +199,37 @@ def test_profile_fails_cleanly_on_bad_files(tmp_path: Path, default_scenario_dir
     _one_line_error(capsys, code)
     code = main(["drivers", "profile", "--trajectories", str(all_bad), "--scenario", str(tmp_path / "nowhere")])
     _one_line_error(capsys, code, "does not exist")
+
+
+HEADER = ("timestamp,longitudinal_position,lateral_position,longitudinal_acceleration,lateral_acceleration,"
+          "time_headway,longitudinal_speed,edge\n")
+
+
+def test_profile_exits_nonzero_when_few_rows_are_usable(tmp_path: Path, default_scenario_dir: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    # 2 usable rows of 10 (20 %): under the default 50 %, refused with the bad lines named.
+    mostly_bad = tmp_path / "mostly-bad.csv"
+    rows = [f"{t},0,0,0,0,,{'fast' if t >= 2 else 1},J1_5toJ1_4" for t in range(10)]
+    mostly_bad.write_text(HEADER + "\n".join(rows) + "\n")
+    scenario = ["--scenario", str(default_scenario_dir)]
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario])
+    _one_line_error(capsys, code, "only 20.00% of the rows are usable", "line 4", "line 5")
+    # A lower share lets it through: the profile is all unknown, but it is made.
+    assert main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["report"]["usable_rows"] == 2 and data["profile"]["method"] == "route-choice"
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "2"])
+    _one_line_error(capsys, code, "--min-usable-share")
+
+
+def test_profile_command_starts_without_torch(tmp_path: Path, default_scenario_dir: Path) -> None:
+    history = tmp_path / "two-rows.csv"
+    history.write_text(HEADER + "0,0,0,0,0,,1,J1_5toJ1_4\n1,1,0,0,0,,1,J1_5toJ1_4\n")
+    script = ("import sys; from service.cli import main; "
+              f"code = main(['drivers', 'profile', '--trajectories', {str(history)!r}, '--scenario', {str(default_scenario_dir)!r}]); "
+              "print('exit', code, 'torch' in sys.modules, 'libsumo' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    assert done.stdout.strip().splitlines()[-1] == "exit 0 False False", done.stdout + done.stderr
 
 
 def test_truth_files_are_written_whole_and_readable_by_others(tmp_path: Path) -> None:
