@@ -28,11 +28,13 @@ import numpy as np
 
 from models.network import RoadNetwork
 from models.preferences import ATTRIBUTES, VOCABULARY, static_attribute_codes
-from models.profiling import OccupancyLog, profile_driver
+from models.profiling import NORMAL_SHARE, OccupancyLog, ProfilingConfig, profile_driver
 from models.trajectory import TrajectoryRecords, read_trajectories, write_trajectories
 from reporting import write_json_report
 
 SAMPLE_HZ = 10.0
+# The random walk shows the preferences in how it is driven, not where: the paper's rule (normal-driving shares).
+RULE = ProfilingConfig(method=NORMAL_SHARE)
 SPEED_MPS = 10.0
 
 
@@ -129,7 +131,7 @@ def main() -> None:
         t0 = time.perf_counter()
         records, report = read_trajectories(path, network)
         t1 = time.perf_counter()
-        profile = profile_driver(records, network, log)
+        profile = profile_driver(records, network, log, config=RULE)
         t2 = time.perf_counter()
         result["edge_ids"] = {
             "records": len(records), "file_mb": round(path.stat().st_size / 1e6, 1), "bad_rows": report.bad_count,
@@ -144,7 +146,7 @@ def main() -> None:
         path = write_trajectories(Path(tmp) / "driver.jsonl", history, network)
         t0 = time.perf_counter()
         records, report = read_trajectories(path, network)
-        profile = profile_driver(records, network, log)
+        profile = profile_driver(records, network, log, config=RULE)
         t2 = time.perf_counter()
         result["jsonl"] = {
             "records": len(records), "bad_rows": report.bad_count, "total_s": round(t2 - t0, 2),
@@ -158,7 +160,7 @@ def main() -> None:
         t0 = time.perf_counter()
         records, report = read_trajectories(path, network)
         t1 = time.perf_counter()
-        profile = profile_driver(records, network, log)
+        profile = profile_driver(records, network, log, config=RULE)
         t2 = time.perf_counter()
         result["positions"] = {
             "records": args.position_records, "noise_m": 3.0, "matched": report.map_matched_rows, "bad_rows": report.bad_count,

@@ -12,9 +12,9 @@ are written as CSV, read back with ``read_trajectories`` and profiled; the scrip
   mode; plus the share of constrained (queued) traversals, by true mode and by traffic class;
 * the recovered preference per attribute (correct / unknown / wrong) after 0.5, 1, 2, 4 (and 8)
   h of history (prefixes of the same histories), and the same with queued traversals counted as
-  evidence (``ProfilingConfig(count_constrained=True)``, the rule before that fix) and with the
+  evidence (``ProfilingConfig(count_constrained=True, method=NORMAL_SHARE)``, the rule before that fix) and with the
   traffic rule before the current one (mean occupancy over the traversal, marginal shares:
-  ``ProfilingConfig(traffic_at="mean", stratified_attributes=())``) for comparison;
+  ``ProfilingConfig(traffic_at="mean", stratified_attributes=(), method=NORMAL_SHARE)``) for comparison;
 * profiling throughput (``profile_trajectory_file``: parse + classify + identify) in records/s.
 
     .venv/bin/python bench/drivers_sumo.py --hours 8        # writes bench/drivers_sumo.json (~5 min)
@@ -35,7 +35,8 @@ import numpy as np
 
 from models.behaviour import INDICATORS, BehaviourThresholds, classify_traversals
 from models.preferences import ATTRIBUTES
-from models.profiling import ProfilingConfig, profile_driver, profile_trajectory_file
+from models.profiling import NORMAL_SHARE, ProfilingConfig, profile_driver, profile_trajectory_file
+from models.route_choice import NO_PREFERENCE, UNKNOWN
 from models.trajectory import read_trajectories
 from simulator_bridge.drivers import SyntheticDriverConfig, simulate_drivers, write_history
 from simulator_bridge.scenario import Scenario
@@ -105,7 +106,11 @@ def classification(histories, network) -> dict[str, object]:
     }
 
 
-def recovery(histories, network, hours: float, config: ProfilingConfig = ProfilingConfig()) -> dict[str, object]:
+# These drivers show their preferences in how they drive; SUMO routes them by time. The paper's rule reads the former.
+RULE = ProfilingConfig(method=NORMAL_SHARE)
+
+
+def recovery(histories, network, hours: float, config: ProfilingConfig = RULE) -> dict[str, object]:
     """Correct / unknown / wrong per attribute, profiling each driver's first ``hours`` of samples."""
     tally = {a: {"correct": 0, "unknown": 0, "wrong": 0} for a in ATTRIBUTES}
     for history in histories:
@@ -120,6 +125,19 @@ def recovery(histories, network, hours: float, config: ProfilingConfig = Profili
         total = drivers * len(attributes)
         summary[name] = {key: round(sum(tally[a][key] for a in attributes) / total, 4) for key in ("correct", "unknown", "wrong")}
     return summary
+
+
+def route_choice_answers(histories, network) -> dict[str, dict[str, int]]:
+    """Per attribute, how often the route-choice method said none / unknown / a value (confident or not)."""
+    out = {a: {"none": 0, "unknown": 0, "value": 0, "value_confident": 0} for a in ATTRIBUTES}
+    for history in histories:
+        profile = profile_driver(history.records, network)
+        for a in ATTRIBUTES:
+            answer = profile.preferences[a]
+            key = "none" if answer == NO_PREFERENCE else "unknown" if answer == UNKNOWN else (
+                "value_confident" if profile.confidence[a] >= 0.9 else "value")
+            out[a][key] += 1
+    return out
 
 
 def main() -> None:
@@ -176,12 +194,15 @@ def main() -> None:
         "thresholds": {k: v for k, v in vars(BehaviourThresholds()).items() if k in ("free_speed_mps", "min_free_share")},
         "recovery": [recovery(histories, network, h) for h in hours_grid],
         # The same histories with queued traversals counted as evidence (the rule before that fix).
-        "recovery_counting_constrained": [recovery(histories, network, h, ProfilingConfig(count_constrained=True))
+        "recovery_counting_constrained": [recovery(histories, network, h, ProfilingConfig(count_constrained=True, method=NORMAL_SHARE))
                                           for h in hours_grid],
         # The same histories with the traffic rule before this one: mean occupancy, marginal shares.
-        "recovery_mean_traffic_marginal": [recovery(histories, network, h, ProfilingConfig(traffic_at="mean", stratified_attributes=()))
+        "recovery_mean_traffic_marginal": [recovery(histories, network, h, ProfilingConfig(traffic_at="mean", stratified_attributes=(), method=NORMAL_SHARE))
                                            for h in hours_grid],
-        "profiles": {h.driver_id: {"truth": h.preferences.to_dict(), **{k: v for k, v in profile_driver(h.records, network).to_dict().items()
+        # The route-choice method on the same drivers: their routes carry no preference (SUMO's fastest
+        # routes), so the right answer for it is "none" or "unknown", never a value.
+        "route_choice_answers": route_choice_answers(histories, network),
+        "profiles": {h.driver_id: {"truth": h.preferences.to_dict(), **{k: v for k, v in profile_driver(h.records, network, config=RULE).to_dict().items()
                                                                       if k in ("preferences", "confidence", "reasons", "traversals",
                                                                                "constrained_traversals_skipped")}}
                      for h in histories},

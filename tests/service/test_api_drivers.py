@@ -93,6 +93,10 @@ def test_csv_trajectory_upload_derives_and_stores_a_profile(api: Api) -> None:
     assert derived["records"] == len(rows) and derived["traversals"] > 0
     assert set(derived["confidence"]) == {"road_type", "lanes", "complexity", "traffic"}
     assert derived["normal_share"] == 1.0  # a calm driver throughout
+    # The profiler the CLI runs, and the stored profile says which method answered and from how many trips.
+    assert derived["method"] == "route-choice" and derived["baseline"]["method"] == "normal-share"
+    # All 12 trips drive one route: each is a choice, or is left out with its reason.
+    assert derived["trips"] + sum(derived["route_choice"]["trips_left_out"].values()) == 12
     stored = api.client.get("/v1/drivers/alice/preferences", headers=ALICE).json()
     assert stored["derived"] == derived and stored["explicit"] is None
     # An explicit vector set later wins for model selection; the derived profile stays.
@@ -128,7 +132,8 @@ def test_large_jsonl_upload_answers_with_a_job(api: Api) -> None:
     polled = poll_until_finished(api, response.headers["location"])
     assert polled["status"] == "done", polled
     assert polled["report"]["total_rows"] == len(rows) and polled["report"]["format"] == "jsonl"
-    assert api.client.get("/v1/drivers/alice/preferences", headers=ALICE).json()["derived"]["records"] == len(rows)
+    derived = api.client.get("/v1/drivers/alice/preferences", headers=ALICE).json()["derived"]
+    assert derived["records"] == len(rows) and derived["method"] == "route-choice"
     assert_problem(api.client.get(response.headers["location"], headers=UNBOUND), 403)
     assert_problem(api.client.get("/v1/jobs/" + "0" * 32, headers=ALICE), 404)
 
