@@ -322,18 +322,42 @@ class CandidateGenerator:
         bounds. Raises RouteQueryError for bad indices or k, UnreachableError when no path exists.
         """
         source, destination = self._check_pair(source, destination)
+        paths = self._candidates(self._departing(source), self._arriving(destination), snapshot, k)
+        if paths is None:
+            raise self._unreachable(source, destination)
+        return paths
+
+    def candidates_between_edges(self, first_edge: int, last_edge: int, snapshot: Snapshot, k: int = 4) -> list[CandidatePath]:
+        """``candidates`` for a trip that starts by driving ``first_edge`` and ends on ``last_edge``:
+        every path begins and ends with them (a driven trip's alternatives; its start and end are given).
+
+        Raises RouteQueryError for bad indices or k, UnreachableError when ``last_edge`` cannot be reached.
+        """
+        for name, edge in (("first_edge", first_edge), ("last_edge", last_edge)):
+            if isinstance(edge, bool) or not isinstance(edge, Integral) or not 0 <= edge < self._edges:
+                raise RouteQueryError(f"{name} must be an edge index in 0..{self._edges - 1}, got {edge!r}")
+        if first_edge == last_edge:
+            raise RouteQueryError("first_edge and last_edge are the same edge; a trip between them has no route to choose")
+        paths = self._candidates(np.array([first_edge], np.int32), np.array([last_edge], np.int32), snapshot, k)
+        if paths is None:
+            ids = self.network.edge_ids
+            raise UnreachableError(f"no drivable path from edge {ids[first_edge]!r} to edge {ids[last_edge]!r} that makes only allowed turns")
+        return paths
+
+    def _candidates(self, departing: np.ndarray, arriving: np.ndarray, snapshot: Snapshot, k: int) -> list[CandidatePath] | None:
+        """The search behind both public queries, from the seed edges on either side; None: unreachable."""
         if isinstance(k, bool) or not isinstance(k, Integral) or k < 1:
             raise RouteQueryError(f"k must be a positive whole number of candidate paths, got {k!r}")
         check_snapshot(self.network, snapshot)
         travel = edge_travel_times(self.network, snapshot)
         cost = edge_costs(self.network, snapshot)
-        query = self._query(source, destination, cost, travel)
+        query = self._query(departing, arriving, cost, travel)
 
         dist_s, pred_s = self._search_forward(query.forward, query.departing)
         arrival = dist_s[query.arriving] + query.weight[query.arriving]
         last = int(query.arriving[int(np.argmin(arrival))]) if arrival.size else -1
         if last < 0 or not np.isfinite(dist_s[last]):
-            raise self._unreachable(source, destination)
+            return None
         cost_limit = float(arrival.min()) * (1.0 + self.settings.max_stretch) + 1e-9
         chosen = _Chosen(self.network.length, self.settings.max_overlap, k)
         pred_s_list = pred_s.tolist()
@@ -471,14 +495,13 @@ class CandidateGenerator:
     def _arriving(self, junction: int) -> np.ndarray:
         return self._in_order[self._in_start[junction] : self._in_start[junction + 1]]
 
-    def _query(self, source: int, destination: int, cost: np.ndarray, travel: np.ndarray) -> _Query:
+    def _query(self, departing: np.ndarray, arriving: np.ndarray, cost: np.ndarray, travel: np.ndarray) -> _Query:
         weight = cost.copy()
-        arriving = self._arriving(destination)
         # Arriving at the destination crosses no junction, so its in-edges pay no wait or crossing.
         weight[arriving] = travel[arriving]
         return _Query(
             weight=weight,
-            departing=self._departing(source),
+            departing=departing,
             arriving=arriving,
             forward=self._forward(weight[self._turn_from]),
             backward=self._backward(weight[self._bwd_head]),

@@ -465,17 +465,18 @@ def route_conditions(network: RoadNetwork, traffic: TrafficLookup | None) -> Con
 
 
 def candidate_alternatives(network: RoadNetwork, k: int) -> AlternativesFn:
-    """Alternatives as the planner makes them: ``models.paths`` K candidates under the given times."""
+    """Alternatives as the planner makes them: ``models.paths`` K candidates from a trip's first
+    edge to its last, under the given travel times."""
     from models.paths import CandidateGenerator  # scipy's csgraph; only the route-choice method needs it
     from models.snapshot import Snapshot
 
     generator = CandidateGenerator(network)
     base = Snapshot.free_flow(network)
 
-    def alternatives(source: int, destination: int, edge_time: np.ndarray) -> list[np.ndarray]:
+    def alternatives(first_edge: int, last_edge: int, edge_time: np.ndarray) -> list[np.ndarray]:
         base.travel_time = np.asarray(edge_time, np.float32)
         try:
-            return [path.edges for path in generator.candidates(source, destination, base, k)]
+            return [path.edges for path in generator.candidates_between_edges(first_edge, last_edge, base, k)]
         except UnreachableError:
             return []
 

@@ -38,7 +38,7 @@ FEATURES: tuple[str, ...] = (TIME_FEATURE, PATH_SIZE_FEATURE) + tuple(f"{a}={v}"
 
 #: ``time in s -> (travel time per edge in s (E,), traffic code per edge (E,): 0 low, 1 high, -1 unknown)``.
 ConditionsLookup = Callable[[float], tuple[np.ndarray, np.ndarray]]
-#: ``(source junction, destination junction, travel times (E,)) -> alternative routes as edge arrays``.
+#: ``(first edge, last edge, travel times (E,)) -> alternative routes (edge arrays from first to last edge)``.
 AlternativesFn = Callable[[int, int, np.ndarray], list[np.ndarray]]
 
 
@@ -247,9 +247,8 @@ class ChoiceData:
 
 def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: AlternativesFn,
                   conditions: ConditionsLookup | None = None) -> ChoiceData:
-    """One choice set per trip: the driven route and the alternatives under that time's conditions
-    (each the trip's first edge, a path of ``alternatives`` between that edge's end and the last
-    edge's start, and the last edge; an alternative that makes a forbidden turn or repeats an edge is dropped).
+    """One choice set per trip: the driven route and the alternatives from its first edge to its
+    last under that time's conditions (the trip had to start and end on those edges).
 
     Without ``conditions`` every edge takes its free-flow time and traffic is unknown. Travel
     times are capped at length / ``QUEUE_DISCHARGE_SPEED_MPS`` as the planner caps them: a queue
@@ -265,18 +264,13 @@ def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: Alterna
         else:
             edge_time, traffic = conditions(trip.time_start)
         edge_time = np.clip(np.asarray(edge_time, np.float64), 1e-3, cap)
-        # The trip starts on its first edge and ends on its last whatever the route: the choice
-        # is what lies between, so every alternative is first edge + a path + last edge.
-        first, last = trip.edges[0], trip.edges[-1]
-        source, destination = int(network.edge_to[first]), int(network.edge_from[last])
+        # The trip starts on its first edge and ends on its last whatever the route: the choice is
+        # what lies between, so every alternative runs from the first edge to the last.
         routes = [trip.edges]
-        if source != destination:
-            for middle in alternatives(source, destination, edge_time):
-                route = np.concatenate([[first], np.asarray(middle, np.int32), [last]]).astype(np.int32)
-                if not network.turns_allowed(route[:-1], route[1:]).all() or len(set(route.tolist())) < len(route):
-                    continue
-                if not any(len(route) == len(r) and np.array_equal(route, r) for r in routes):
-                    routes.append(route)
+        for route in alternatives(int(trip.edges[0]), int(trip.edges[-1]), edge_time):
+            route = np.asarray(route, np.int32)
+            if not any(len(route) == len(r) and np.array_equal(route, r) for r in routes):
+                routes.append(route)
         if len(routes) < 2:
             skipped["no_alternative"] += 1
             continue

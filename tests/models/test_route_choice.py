@@ -85,11 +85,17 @@ def ladder_network(segments: int = 8, seed: int = 3) -> RoadNetwork:
     )
 
 
-def ladder_alternatives(network: RoadNetwork):
+def ladder_middles(source: int, destination: int) -> list[np.ndarray]:
     """Four paths between junctions a < b: all straight, all curved, and the two alternations."""
-    def alternatives(source: int, destination: int, edge_time: np.ndarray) -> list[np.ndarray]:
-        segments = np.arange(source, destination)
-        return [2 * segments + pattern for pattern in (0, 1, segments % 2, 1 - segments % 2)]
+    segments = np.arange(source, destination)
+    return [2 * segments + pattern for pattern in (0, 1, segments % 2, 1 - segments % 2)]
+
+
+def ladder_alternatives(network: RoadNetwork):
+    """The routes from a first to a last edge through the four ``ladder_middles`` between them."""
+    def alternatives(first_edge: int, last_edge: int, edge_time: np.ndarray) -> list[np.ndarray]:
+        middles = ladder_middles(int(network.edge_to[first_edge]), int(network.edge_from[last_edge]))
+        return [np.concatenate([[first_edge], m, [last_edge]]) for m in middles]
     return alternatives
 
 
@@ -99,13 +105,12 @@ def ladder_history(network: RoadNetwork, curved_weight: float, trips: int, seed:
     Each trip starts on a random edge of segment a and ends on one of segment b - 1; between them
     it takes one of ``ladder_alternatives``' four paths, which is what the profiler compares."""
     rng = np.random.default_rng(seed)
-    middles = ladder_alternatives(network)
     edges, trip_index = [], []
     for t in range(trips):
         a = int(rng.integers(0, 4))
         b = int(rng.integers(a + 3, network.num_junctions))
         first, last = 2 * a + int(rng.integers(2)), 2 * (b - 1) + int(rng.integers(2))
-        routes = [np.concatenate([[first], middle, [last]]) for middle in middles(a + 1, b - 1, network.free_flow_time)]
+        routes = ladder_alternatives(network)(first, last, network.free_flow_time)
         times = np.array([network.free_flow_time[r].sum() for r in routes])
         curved = np.array([network.free_flow_time[r][network.road_type[r] == 1].sum() for r in routes]) / times
         utility = -30.0 * np.log(times / times.min()) + curved_weight * curved + rng.gumbel(size=len(routes))
