@@ -148,6 +148,21 @@ def test_short_red_keeps_the_direct_path_fastest(hand) -> None:
     assert paths[0].signal_wait == pytest.approx(5)
 
 
+def test_candidates_between_edges_start_and_end_on_them(hand) -> None:
+    network, generator = hand
+    # From EA (into A) to BD: every path starts with EA and ends with BD, so only AB and AB2 remain
+    # between them. EA 10 s + AB 12 s + BD 11 s = 33 s; EA 10 + AB2 45 + BD 11 = 66 s.
+    paths = generator.candidates_between_edges(EA, BD, hand_snapshot(network), k=4)
+    assert [edge_list(p) for p in paths] == [[EA, AB, BD], [EA, AB2, BD]]
+    assert [p.actual_time for p in paths] == pytest.approx([33, 66])
+    with pytest.raises(UnreachableError, match="from edge 'BD' to edge 'EA'"):
+        generator.candidates_between_edges(BD, EA, hand_snapshot(network))
+    with pytest.raises(RouteQueryError, match="last_edge must be an edge index"):
+        generator.candidates_between_edges(EA, 99, hand_snapshot(network))
+    with pytest.raises(RouteQueryError, match="same edge"):
+        generator.candidates_between_edges(AB, AB, hand_snapshot(network))
+
+
 def test_k_limits_the_count_and_keeps_the_fastest(hand) -> None:
     network, generator = hand
     snapshot = hand_snapshot(network, ab_red_for=30.0)
