@@ -8,9 +8,10 @@ Made without the profiler's rules, to test it on drivers it was not built around
   a share of the normal drivers keeps SUMO's own defaults, the case the issue found flagged.
 * **Route choice.** A driver with preferences has a hidden preference vector and an effort
   weight w: each trip SUMO's router (``vehicle.rerouteEffort``) minimises the sum over edges of
-  ``travel time x (1 + w x attributes not matching) x lognormal noise``, with the edge's current
-  SUMO travel time and traffic class (occupancy at the trip's start). A driver with no preference
-  has w = 0: the same router on noisy travel times.
+  ``travel time x (1 + w x attributes not matching) x lognormal noise``, with the edge's
+  free-flow time (or SUMO's current travel time, ``effort_time``) and its traffic class from the
+  occupancy at the trip's start. A driver with no preference has w = 0: the same router on noisy
+  travel times.
 * **Traffic log.** Every ``conditions_interval_s`` the occupancy and travel time of every edge
   are logged (the node's recorded live state), for the profiler's alternatives of each trip.
 
@@ -64,6 +65,10 @@ class HeldoutConfig:
     """Range of w: each attribute not matching the preference makes an edge (1 + w) times dearer."""
     effort_noise: float = 0.15
     """Standard deviation of the log-normal noise on every edge's effort, drawn per trip."""
+    effort_time: str = "free-flow"
+    """Time base of the efforts: "free-flow" (length / speed limit: what a driver knows of a road
+    ahead) or "current" (SUMO's last-step travel time, which reads a queue at a red light as
+    length / ~0 m/s)."""
     conditions_interval_s: float = 60.0
     """Interval of the traffic log (occupancy and travel time of every edge)."""
     driving: SyntheticDriverConfig = field(default_factory=SyntheticDriverConfig)
@@ -163,7 +168,10 @@ class _EffortRun(_Run):
         """Every edge's effort for this trip: SUMO travel time x (1 + w x mismatches) x noise."""
         spec = self.truth[driver.driver_id]
         ids = self.network.edge_ids
-        travel = np.array([libsumo.edge.getTraveltime(e) for e in ids])
+        if self.heldout.effort_time == "current":
+            travel = np.array([libsumo.edge.getTraveltime(e) for e in ids])
+        else:
+            travel = self.network.free_flow_time.astype(np.float64)
         noise = np.exp(self.heldout.effort_noise * driver.rng.standard_normal(len(ids)))
         if spec.preferences is None:
             return travel * noise
@@ -208,6 +216,8 @@ def simulate_heldout_drivers(
     """Drive the held-out drivers ``hours`` each; their histories and the network's traffic log."""
     driving = config.driving
     check_fleet_settings(scenario, len(drivers), hours, driving)
+    if config.effort_time not in ("free-flow", "current"):
+        raise SyntheticDriverError(f"effort_time must be 'free-flow' or 'current', got {config.effort_time!r}")
     if not math.isfinite(config.effort_noise) or config.effort_noise < 0:
         raise SyntheticDriverError(f"effort_noise must be a non-negative number, got {config.effort_noise}")
     truth = {d.driver_id: d for d in drivers}
