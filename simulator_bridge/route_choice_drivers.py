@@ -187,9 +187,14 @@ class _EffortRun(_Run):
         vehicle = f"synthetic.{trip_id}"
         for _ in range(100):
             origin, destination = (network.edge_ids[int(i)] for i in driver.rng.integers(network.num_edges, size=2))
-            if origin == destination or len(libsumo.simulation.findRoute(origin, destination, vType=type_id).edges) < self.config.min_route_edges:
+            if origin == destination:
                 continue
-            libsumo.route.add(f"route.{vehicle}", [origin, destination])
+            fastest = libsumo.simulation.findRoute(origin, destination, vType=type_id).edges
+            if len(fastest) < self.config.min_route_edges:
+                continue
+            # A whole route, not just its two ends: SUMO routes a two-edge "trip" again by travel
+            # time when the vehicle is inserted, which would undo the effort routing below.
+            libsumo.route.add(f"route.{vehicle}", list(fastest))
             libsumo.vehicle.add(vehicle, f"route.{vehicle}", typeID=type_id, depart="now", departLane="best", departSpeed="0")
             for edge_id, effort in zip(network.edge_ids, self.efforts(driver)):
                 libsumo.vehicle.setEffort(vehicle, edge_id, float(effort))
