@@ -43,6 +43,8 @@ bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/drivers.py
 	$(BIN)/python bench/drivers_sumo.py --hours 8
 	$(BIN)/python bench/drivers_sumo.py --hours 24 --periods morning afternoon evening --out bench/drivers_sumo_allday.json
+	# Held-out drivers (issue 16): SUMO vehicle types and effort routing, fresh seed; about 15 minutes.
+	$(BIN)/python bench/drivers_heldout.py
 	# Closed loop, one seed (about 5 minutes; docs/closed-loop.md gives the full run's command).
 	$(BIN)/edgeroute fleet evaluate --scenario scenarios/bench-lust-crop --bundles bundles/lust-crop \
 	    --levels calibrated=1.0,heavy=1.3 --shares 0.3 --seeds 5000 --window-s 600 --drain-s 600 --out bench/closed-loop

@@ -138,7 +138,7 @@ def goals(result: dict[str, object], hours: list[float]) -> dict[str, dict[str, 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", type=Path, default=REPO / "scenarios" / "default")
-    parser.add_argument("--drivers", type=int, default=24)
+    parser.add_argument("--drivers", type=int, default=18)
     parser.add_argument("--hours", type=float, default=8.0)
     parser.add_argument("--seed", type=int, default=16016, help="seed of the drivers and SUMO (nothing was tuned on it)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "drivers_heldout.json")

@@ -4,11 +4,14 @@ Every trip of a history is a choice: the route driven against the alternatives t
 between the same two junctions (the K candidates of ``models.paths`` under that time's travel
 times, plus the driven route when it is not among them). A route's utility is
 
-    V = b_time * (-log(T / T_min)) + b_ps * log(PS) + sum over attribute values v of b_v * share_v
+    V = b_time * (-log(F / F_min)) + b_delay * (-(log(T / F) - min log(T / F)))
+        + b_ps * log(PS) + sum over attribute values v of b_v * share_v
 
-with T the route's travel time, T_min the least T in the choice set, PS the path size of
-Ben-Akiva & Bierlaire (overlap correction) and share_v the share of the route's travel time on
-edges with value v of an attribute (the first value of each attribute is the reference, b = 0).
+with F the route's free-flow time, T its travel time under that time's traffic (the minimum taken
+over the choice set), PS the path size of Ben-Akiva & Bierlaire (overlap correction) and share_v
+the share of the route's free-flow time on edges with value v of an attribute (the first value of
+each attribute is the reference, b = 0). Free-flow time and congestion delay have weights of
+their own: drivers differ in how much they know of, and avoid, the traffic of the moment.
 The weights are fitted by maximum likelihood with a small ridge term (multinomial logit). A
 value's weight divided by b_time is the log-time the driver trades for driving the whole route
 on it (its *willingness*). Confidence comes from a bootstrap over trips. The design argument is in
@@ -20,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numpy as np
 
@@ -30,11 +34,14 @@ from models.preferences import ATTRIBUTES, VOCABULARY, static_attribute_codes
 UNKNOWN = "unknown"
 NO_PREFERENCE = "none"
 TIME_FEATURE = "time"
+DELAY_FEATURE = "delay"
 PATH_SIZE_FEATURE = "path_size"
 
 #: Non-reference values of each attribute: one feature (time share) each, in ATTRIBUTES order.
 ATTRIBUTE_FEATURES: tuple[tuple[str, str], ...] = tuple((a, v) for a in ATTRIBUTES for v in VOCABULARY[a][1:])
-FEATURES: tuple[str, ...] = (TIME_FEATURE, PATH_SIZE_FEATURE) + tuple(f"{a}={v}" for a, v in ATTRIBUTE_FEATURES)
+FEATURES: tuple[str, ...] = (TIME_FEATURE, DELAY_FEATURE, PATH_SIZE_FEATURE) + tuple(f"{a}={v}" for a, v in ATTRIBUTE_FEATURES)
+#: Column of the first attribute feature.
+ATTRIBUTE_START = 3
 
 #: ``time in s -> (travel time per edge in s (E,), traffic code per edge (E,): 0 low, 1 high, -1 unknown)``.
 ConditionsLookup = Callable[[float], tuple[np.ndarray, np.ndarray]]
@@ -61,8 +68,8 @@ class RouteChoiceConfig:
     ridge: float = 0.05
     """L2 penalty on the attribute and path-size weights (keeps them finite when a value separates the choices)."""
     time_ridge: float = 0.001
-    """L2 penalty on the time weight: small, since log-time differences are small numbers (0.01-0.5),
-    but not 0, so that a driver who always takes the fastest route still gets a finite fit."""
+    """L2 penalty on the time and delay weights: small, since log-time differences are small numbers
+    (0.01-0.5), but not 0, so that a driver who always takes the fastest route still gets a finite fit."""
     bootstrap: int = 200
     """Bootstrap resamples of the trips for the confidences."""
     seed: int = 0
@@ -70,10 +77,10 @@ class RouteChoiceConfig:
     min_confidence: float = 0.9
     """Below this share of resamples agreeing on the preferred value an attribute is unknown."""
     indifference_log_time: float = 0.05
-    """An attribute is "no preference" when, in ``indifference_quantile`` of the resamples, no value
-    is worth more than this log-time (0.05: a detour of about 5 %) over another."""
+    """An attribute is "no preference" when, at ``indifference_quantile`` confidence, no value is
+    worth more than this log-time (0.05: a detour of about 5 %) over another."""
     indifference_quantile: float = 0.9
-    """Resample quantile of the willingness spread compared with ``indifference_log_time``."""
+    """One-sided confidence of that bound (from the fit's covariance; 0.9: 1.28 standard errors)."""
     priority_min_willingness: float = 0.15
     """A known attribute whose preferred value leads the next by this log-time is a priority."""
 
@@ -88,7 +95,7 @@ class RouteChoiceConfig:
     @property
     def penalties(self) -> np.ndarray:
         """(F,) ridge of each weight in ``FEATURES`` order."""
-        return np.array([self.time_ridge] + [self.ridge] * (len(FEATURES) - 1))
+        return np.array([self.time_ridge, self.time_ridge] + [self.ridge] * (len(FEATURES) - 2))
 
 
 # ---- the logit ----------------------------------------------------------------------------------
@@ -117,6 +124,16 @@ def _gradient_hessian(beta: np.ndarray, x: np.ndarray, mask: np.ndarray, chosen:
     centred = x - mean[:, None, :]
     hessian = -np.einsum("n,nj,njf,njg->fg", weights, p, centred, centred)
     return gradient, hessian
+
+
+def logit_covariance(beta: np.ndarray, x: np.ndarray, mask: np.ndarray, chosen: np.ndarray) -> np.ndarray:
+    """Inverse of the information matrix (minus the log-likelihood's Hessian, no ridge) at ``beta``.
+
+    A direction the choices do not inform has (near) zero information and gets a huge variance,
+    so it can never pass for a small effect.
+    """
+    _, hessian = _gradient_hessian(beta, x, mask, chosen, np.ones(len(chosen)))
+    return np.linalg.inv(-hessian + 1e-6 * np.eye(len(beta)))
 
 
 def fit_logit(x: np.ndarray, mask: np.ndarray, chosen: np.ndarray, *, ridge: float | np.ndarray = 0.0,
@@ -173,25 +190,29 @@ def path_size(routes: list[np.ndarray], edge_time: np.ndarray) -> np.ndarray:
     return np.array(sizes)
 
 
-def route_features(routes: list[np.ndarray], edge_time: np.ndarray, edge_codes: np.ndarray) -> np.ndarray:
+def route_features(routes: list[np.ndarray], free_flow: np.ndarray, edge_time: np.ndarray, edge_codes: np.ndarray) -> np.ndarray:
     """(J, F) features of one choice set in ``FEATURES`` order (module docstring).
 
-    ``edge_codes`` (E, 4) holds every edge's attribute codes (-1 unknown); a feature with an
-    unknown code on any alternative's edge is 0 for the whole set, so that set says nothing about it.
+    ``free_flow`` and ``edge_time`` are every edge's free-flow and current seconds; ``edge_codes``
+    (E, 4) its attribute codes (-1 unknown). A feature with an unknown code on any alternative's
+    edge is 0 for the whole set, so that set says nothing about it.
     """
-    times = np.array([float(edge_time[r].sum()) for r in routes])
+    base = np.array([float(free_flow[r].sum()) for r in routes])
+    current = np.array([float(edge_time[r].sum()) for r in routes])
+    delay = np.log(current / base)
     out = np.zeros((len(routes), len(FEATURES)))
-    out[:, 0] = -np.log(times / times.min())
-    out[:, 1] = np.log(path_size(routes, edge_time))
+    out[:, 0] = -np.log(base / base.min())
+    out[:, 1] = -(delay - delay.min())
+    out[:, 2] = np.log(path_size(routes, free_flow))
     for j, route in enumerate(routes):
-        share = edge_time[route] / times[j]
+        share = free_flow[route] / base[j]
         for f, (attribute, value) in enumerate(ATTRIBUTE_FEATURES):
-            out[j, 2 + f] = float(share[edge_codes[route, ATTRIBUTES.index(attribute)] == VOCABULARY[attribute].index(value)].sum())
+            out[j, ATTRIBUTE_START + f] = float(share[edge_codes[route, ATTRIBUTES.index(attribute)] == VOCABULARY[attribute].index(value)].sum())
     for col, attribute in enumerate(ATTRIBUTES):
         if any((edge_codes[r, col] < 0).any() for r in routes):
             for f, (a, _) in enumerate(ATTRIBUTE_FEATURES):
                 if a == attribute:
-                    out[:, 2 + f] = 0.0
+                    out[:, ATTRIBUTE_START + f] = 0.0
     return out
 
 
@@ -248,7 +269,8 @@ class ChoiceData:
 def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: AlternativesFn,
                   conditions: ConditionsLookup | None = None) -> ChoiceData:
     """One choice set per trip: the driven route and the alternatives from its first edge to its
-    last under that time's conditions (the trip had to start and end on those edges).
+    last (the trip had to start and end on those edges), generated under free-flow times and
+    under that time's conditions.
 
     Without ``conditions`` every edge takes its free-flow time and traffic is unknown. Travel
     times are capped at length / ``QUEUE_DISCHARGE_SPEED_MPS`` as the planner caps them: a queue
@@ -256,6 +278,7 @@ def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: Alterna
     """
     static = static_attribute_codes(network)
     cap = network.length / QUEUE_DISCHARGE_SPEED_MPS
+    free_flow = np.maximum(network.free_flow_time.astype(np.float64), 1e-3)
     rows, chosen = [], []
     skipped = {"no_alternative": 0}
     for trip in trips:
@@ -263,19 +286,22 @@ def build_choices(trips: list[Trip], network: RoadNetwork, alternatives: Alterna
             edge_time, traffic = network.free_flow_time.astype(np.float64), np.full(network.num_edges, -1, np.int8)
         else:
             edge_time, traffic = conditions(trip.time_start)
-        edge_time = np.clip(np.asarray(edge_time, np.float64), 1e-3, cap)
+        edge_time = np.clip(np.asarray(edge_time, np.float64), free_flow, np.maximum(cap, free_flow))
         # The trip starts on its first edge and ends on its last whatever the route: the choice is
         # what lies between, so every alternative runs from the first edge to the last.
+        # Alternatives under free-flow and under the current times: the routes a driver who plans
+        # on typical times and one who sees the traffic of the moment would each have weighed.
         routes = [trip.edges]
-        for route in alternatives(int(trip.edges[0]), int(trip.edges[-1]), edge_time):
-            route = np.asarray(route, np.int32)
-            if not any(len(route) == len(r) and np.array_equal(route, r) for r in routes):
-                routes.append(route)
+        for times in (free_flow,) if conditions is None else (free_flow, edge_time):
+            for route in alternatives(int(trip.edges[0]), int(trip.edges[-1]), times):
+                route = np.asarray(route, np.int32)
+                if not any(len(route) == len(r) and np.array_equal(route, r) for r in routes):
+                    routes.append(route)
         if len(routes) < 2:
             skipped["no_alternative"] += 1
             continue
         codes = np.column_stack([static, np.asarray(traffic, np.int8)])
-        rows.append(route_features(routes, edge_time, codes))
+        rows.append(route_features(routes, free_flow, edge_time, codes))
         chosen.append(0)
     j = max((len(r) for r in rows), default=1)
     x = np.zeros((len(rows), j, len(FEATURES)))
@@ -293,7 +319,7 @@ def value_utilities(beta: np.ndarray) -> dict[str, np.ndarray]:
     beta = np.asarray(beta)
     out: dict[str, np.ndarray] = {}
     for attribute in ATTRIBUTES:
-        cols = [2 + f for f, (a, _) in enumerate(ATTRIBUTE_FEATURES) if a == attribute]
+        cols = [ATTRIBUTE_START + f for f, (a, _) in enumerate(ATTRIBUTE_FEATURES) if a == attribute]
         out[attribute] = np.concatenate([np.zeros(beta.shape[:-1] + (1,)), beta[..., cols]], axis=-1)
     return out
 
@@ -310,14 +336,40 @@ def willingness(beta: np.ndarray) -> dict[str, np.ndarray]:
     return {a: np.where(positive, u / np.where(positive, time_weight, 1.0), np.inf) for a, u in value_utilities(beta).items()}
 
 
-def willingness_spread(beta: np.ndarray) -> dict[str, np.ndarray]:
-    """Per attribute, the log-time between its most and least wanted value (+inf without a time weight)."""
-    out = {}
-    for attribute, w in willingness(beta).items():
-        with np.errstate(invalid="ignore"):
-            spread = w.max(axis=-1) - w.min(axis=-1)
-        out[attribute] = np.where(np.isfinite(w).all(axis=-1), spread, np.inf)
-    return out
+def _value_contrast(attribute: str, a: int, b: int, size: int) -> np.ndarray:
+    """Weights vector c with c @ beta = utility of value a minus value b of ``attribute``."""
+    cols = [None] + [ATTRIBUTE_START + f for f, (x, _) in enumerate(ATTRIBUTE_FEATURES) if x == attribute]
+    c = np.zeros(size)
+    if cols[a] is not None:
+        c[cols[a]] += 1.0
+    if cols[b] is not None:
+        c[cols[b]] -= 1.0
+    return c
+
+
+def lead_probability(beta: np.ndarray, covariance: np.ndarray, attribute: str, best: int) -> float:
+    """Least over the other values of P(value ``best`` has the higher utility), normal approximation."""
+    probabilities = []
+    for other in range(len(VOCABULARY[attribute])):
+        if other != best:
+            c = _value_contrast(attribute, best, other, len(beta))
+            se = math.sqrt(max(float(c @ covariance @ c), 1e-300))
+            probabilities.append(NormalDist().cdf(float(c @ beta) / se))
+    return min(probabilities)
+
+
+def indifference_bound(beta: np.ndarray, covariance: np.ndarray, attribute: str, z: float) -> float:
+    """Upper confidence bound (``z`` standard errors) on the most log-time between two values of
+    ``attribute``: max over value pairs of (|b_u - b_v| + z se) / b_time; +inf unless b_time > 0."""
+    if beta[0] <= 1e-9:
+        return math.inf
+    cols = [ATTRIBUTE_START + f for f, (a, _) in enumerate(ATTRIBUTE_FEATURES) if a == attribute]
+    contrasts = []
+    for i, col in enumerate(cols):
+        contrasts.append(np.eye(len(beta))[col])  # against the reference value
+        contrasts.extend(np.eye(len(beta))[col] - np.eye(len(beta))[other] for other in cols[i + 1:])
+    bounds = [abs(float(c @ beta)) + z * math.sqrt(max(float(c @ covariance @ c), 0.0)) for c in contrasts]
+    return max(bounds) / float(beta[0])
 
 
 @dataclass
@@ -337,18 +389,19 @@ class RouteChoiceFit:
     skipped_trips: dict[str, int]
 
 
-def decide(beta: np.ndarray, resamples: np.ndarray, informative: dict[str, int], trips: int,
+def decide(beta: np.ndarray, covariance: np.ndarray, resamples: np.ndarray, informative: dict[str, int], trips: int,
            config: RouteChoiceConfig = RouteChoiceConfig()) -> tuple[dict[str, str], dict[str, float], dict[str, str], tuple[str, ...]]:
-    """(preferences, confidence, reasons, priorities) from the full fit and (B, F) bootstrap fits.
+    """(preferences, confidence, reasons, priorities) from the full fit, its covariance and (B, F) bootstrap fits.
 
-    Per attribute: unknown when too few choices inform it; "none" (no preference) when in
-    ``indifference_quantile`` of the resamples no value is worth ``indifference_log_time`` over
-    another; else the full fit's best value, with confidence the share of resamples where it is
-    strictly ahead of every other value, unknown below ``min_confidence``.
+    Per attribute: unknown when too few choices inform it; "none" (no preference) when the upper
+    ``indifference_quantile`` confidence bound on the log-time between any two of its values is
+    at most ``indifference_log_time``; else the full fit's best value, with confidence the lesser
+    of the share of resamples where it is strictly ahead of every other value and the normal
+    approximation's probability that it is (``lead_probability``); unknown below ``min_confidence``.
     """
     preferences, confidence, reasons = {}, {}, {}
     full_utility, boot_utility = value_utilities(beta), value_utilities(resamples)
-    full_spread, boot_spread = willingness_spread(beta), willingness_spread(resamples)
+    z = NormalDist().inv_cdf(config.indifference_quantile)
     leads: dict[str, float] = {}
     for attribute in ATTRIBUTES:
         vocab = VOCABULARY[attribute]
@@ -360,24 +413,20 @@ def decide(beta: np.ndarray, resamples: np.ndarray, informative: dict[str, int],
             reasons[attribute] = (f"only {informative[attribute]} trips had alternatives differing in {attribute}, "
                                   f"need {config.min_informative_trips}")
             continue
-        spread = np.minimum(boot_spread[attribute], 1e9)  # +inf (no time weight) would make the quantile NaN
-        if float(np.quantile(spread, config.indifference_quantile)) <= config.indifference_log_time:
-            preferences[attribute] = NO_PREFERENCE
-            confidence[attribute] = float((spread <= config.indifference_log_time).mean())
+        if indifference_bound(beta, covariance, attribute, z) <= config.indifference_log_time:
+            preferences[attribute], confidence[attribute] = NO_PREFERENCE, config.indifference_quantile
             continue
         best = int(np.argmax(full_utility[attribute]))
         others = np.delete(boot_utility[attribute], best, axis=-1).max(axis=-1)
         agree = float((boot_utility[attribute][:, best] > others).mean())  # strictly ahead: a tie is no vote
+        agree = min(agree, lead_probability(beta, covariance, attribute, best))
         confidence[attribute] = agree
         if agree < config.min_confidence:
             reasons[attribute] = f"confidence {agree:.2f} below {config.min_confidence:g}"
             continue
         preferences[attribute] = vocab[best]
-        if len(vocab) == 2:
-            leads[attribute] = float(full_spread[attribute])
-        else:  # the preferred value over the next best, in log-time
-            ordered = np.sort(full_utility[attribute])
-            leads[attribute] = float((ordered[-1] - ordered[-2]) / beta[0]) if beta[0] > 1e-9 else math.inf
+        ordered = np.sort(full_utility[attribute])
+        leads[attribute] = float((ordered[-1] - ordered[-2]) / beta[0]) if beta[0] > 1e-9 else math.inf
     priorities = tuple(sorted((a for a, lead in leads.items() if lead >= config.priority_min_willingness), key=lambda a: -leads[a]))
     return preferences, confidence, reasons, priorities
 
@@ -387,9 +436,10 @@ def fit_route_choice(data: ChoiceData, config: RouteChoiceConfig = RouteChoiceCo
     n = len(data)
     spread = np.where(data.mask[..., None], data.x, np.nan)
     ranges = np.nan_to_num(np.nanmax(spread, axis=1) - np.nanmin(spread, axis=1)) if n else np.zeros((0, len(FEATURES)))
-    informative = {a: int((ranges[:, [2 + f for f, (b, _) in enumerate(ATTRIBUTE_FEATURES) if b == a]]
+    informative = {a: int((ranges[:, [ATTRIBUTE_START + f for f, (b, _) in enumerate(ATTRIBUTE_FEATURES) if b == a]]
                            >= config.min_feature_range).any(axis=1).sum()) for a in ATTRIBUTES}
     beta = np.zeros(len(FEATURES))
+    covariance = np.eye(len(FEATURES)) * 1e6
     resamples = np.zeros((config.bootstrap, len(FEATURES)))
     log_likelihood = null = 0.0
     if n:
@@ -398,9 +448,10 @@ def fit_route_choice(data: ChoiceData, config: RouteChoiceConfig = RouteChoiceCo
         for b in range(config.bootstrap):
             counts = np.bincount(rng.integers(n, size=n), minlength=n).astype(np.float64)
             resamples[b] = fit_logit(data.x, data.mask, data.chosen, ridge=config.penalties, weights=counts, start=beta)
+        covariance = logit_covariance(beta, data.x, data.mask, data.chosen)
         log_likelihood = logit_log_likelihood(beta, data.x, data.mask, data.chosen)
         null = -float(np.log(data.mask.sum(axis=1)).sum())
-    preferences, confidence, reasons, priorities = decide(beta, resamples, informative, n, config)
+    preferences, confidence, reasons, priorities = decide(beta, covariance, resamples, informative, n, config)
     will = willingness(beta)
     return RouteChoiceFit(
         preferences=preferences, confidence=confidence, reasons=reasons, priorities=priorities,

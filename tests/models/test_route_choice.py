@@ -58,31 +58,20 @@ def test_path_size_by_hand() -> None:
 
 
 def test_route_features_by_hand() -> None:
-    times = np.array([10.0, 10.0, 30.0])
+    free_flow = np.array([10.0, 10.0, 30.0])
+    current = np.array([10.0, 30.0, 30.0])  # edge 1 is congested: 3x its free-flow time
     codes = np.array([[0, 0, 0, 0], [1, 1, 0, 1], [1, 2, 1, -1]])  # edge 2's traffic unknown
-    x = route_features([np.array([0, 1]), np.array([0, 2])], times, codes)
+    x = route_features([np.array([0, 1]), np.array([0, 2])], free_flow, current, codes)
+    # Free-flow times 20 s and 40 s; current 40 s and 40 s: delays log 2 and 0.
     assert x[:, FEATURES.index("time")] == pytest.approx([0.0, -math.log(40 / 20)])
+    assert x[:, FEATURES.index("delay")] == pytest.approx([-math.log(2), 0.0])
+    # Path sizes by free-flow time: edge 0 is shared. (5 + 10) / 20 and (5 + 30) / 40.
+    assert x[:, FEATURES.index("path_size")] == pytest.approx([math.log(0.75), math.log(35 / 40)])
     assert x[:, CURVED] == pytest.approx([0.5, 0.75])
     assert x[:, FEATURES.index("lanes=two")] == pytest.approx([0.5, 0.0])
     assert x[:, FEATURES.index("lanes=three")] == pytest.approx([0.0, 0.75])
     assert x[:, FEATURES.index("complexity=complex")] == pytest.approx([0.0, 0.75])
     assert (x[:, FEATURES.index("traffic=high")] == 0).all()  # unknown on one alternative: no information
-
-
-def ladder_network(segments: int = 8, seed: int = 3) -> RoadNetwork:
-    """Junctions 0..segments on a line; each neighbour pair joined by a straight and a curved edge
-    of random speed limits, so routes differ in time and in their curved share."""
-    rng = np.random.default_rng(seed)
-    n = 2 * segments
-    xy = np.array([[i * 200.0, 0.0] for i in range(segments + 1)])
-    start = np.repeat(np.arange(segments), 2).astype(np.int32)
-    return RoadNetwork(
-        junction_ids=tuple(f"J{i}" for i in range(segments + 1)), junction_xy=xy, roundabout_junction=np.zeros(segments + 1, bool),
-        edge_ids=tuple(f"e{i}" for i in range(n)), edge_from=start, edge_to=start + 1, lanes=np.ones(n, np.int16),
-        length=np.full(n, 200.0), speed_limit=rng.uniform(9.0, 15.0, n), road_type=np.tile([0, 1], segments).astype(np.int8),
-        complexity=np.zeros(n, np.int8), signalised=np.zeros(n, bool), tls_id=("",) * n, tls_link_index=np.full(n, -1, np.int32),
-        edge_shapes=tuple(xy[[s, s + 1]] + [0.0, 5.0 * (i % 2)] for i, s in enumerate(start)),
-    )
 
 
 def ladder_middles(source: int, destination: int) -> list[np.ndarray]:
