@@ -74,6 +74,22 @@ def test_route_features_by_hand() -> None:
     assert (x[:, FEATURES.index("traffic=high")] == 0).all()  # unknown on one alternative: no information
 
 
+def ladder_network(segments: int = 8, seed: int = 3) -> RoadNetwork:
+    """Junctions 0..segments on a line; each neighbour pair joined by a straight and a curved edge
+    of random speed limits, so routes differ in time and in their curved share."""
+    rng = np.random.default_rng(seed)
+    n = 2 * segments
+    xy = np.array([[i * 200.0, 0.0] for i in range(segments + 1)])
+    start = np.repeat(np.arange(segments), 2).astype(np.int32)
+    return RoadNetwork(
+        junction_ids=tuple(f"J{i}" for i in range(segments + 1)), junction_xy=xy, roundabout_junction=np.zeros(segments + 1, bool),
+        edge_ids=tuple(f"e{i}" for i in range(n)), edge_from=start, edge_to=start + 1, lanes=np.ones(n, np.int16),
+        length=np.full(n, 200.0), speed_limit=rng.uniform(9.0, 15.0, n), road_type=np.tile([0, 1], segments).astype(np.int8),
+        complexity=np.zeros(n, np.int8), signalised=np.zeros(n, bool), tls_id=("",) * n, tls_link_index=np.full(n, -1, np.int32),
+        edge_shapes=tuple(xy[[s, s + 1]] + [0.0, 5.0 * (i % 2)] for i, s in enumerate(start)),
+    )
+
+
 def ladder_middles(source: int, destination: int) -> list[np.ndarray]:
     """Four paths between junctions a < b: all straight, all curved, and the two alternations."""
     segments = np.arange(source, destination)
@@ -118,21 +134,22 @@ def ladder_history(network: RoadNetwork, curved_weight: float, trips: int, seed:
 FAST = ProfilingConfig(route_choice=RouteChoiceConfig(bootstrap=60))
 
 
-@pytest.mark.parametrize(("weight", "expected"), [(3.0, "curved"), (-3.0, "straight"), (0.0, NO_PREFERENCE)])
-def test_route_choice_recovers_a_known_driver(weight: float, expected: str) -> None:
+@pytest.mark.parametrize(("weight", "expected", "trips"), [(3.0, "curved", 80), (-3.0, "straight", 80), (0.0, NO_PREFERENCE, 300)])
+def test_route_choice_recovers_a_known_driver(weight: float, expected: str, trips: int) -> None:
+    # "No preference" needs more trips: it must bound the effect below 0.05 log-time, not just fail to see it.
     net = ladder_network()
-    records = ladder_history(net, weight, trips=80, seed=11)
+    records = ladder_history(net, weight, trips=trips, seed=11)
     profile = profile_driver(records, net, config=FAST, alternatives=ladder_alternatives(net))
-    assert profile.method == ROUTE_CHOICE and profile.trips == 80
+    assert profile.method == ROUTE_CHOICE and profile.trips == trips
     assert profile.preferences["road_type"] == expected
     assert profile.confidence["road_type"] >= 0.9
     # Lanes and complexity never differ between the ladder's routes: the data cannot tell.
     assert profile.preferences["lanes"] == UNKNOWN and "differing in lanes" in profile.reasons["lanes"]
     assert profile.preferences["traffic"] == UNKNOWN and "no traffic source" in profile.reasons["traffic"]
     assert profile.baseline is not None and profile.baseline["method"] == NORMAL_SHARE
-    assert profile.route_choice is not None and profile.route_choice["informative_trips"]["road_type"] > 40
+    assert profile.route_choice is not None and profile.route_choice["informative_trips"]["road_type"] > trips / 2
     again = DriverProfile.from_dict(profile.to_dict())
-    assert again.preferences == profile.preferences and again.trips == 80
+    assert again.preferences == profile.preferences and again.trips == trips
 
 
 def test_evidence_is_counted_in_trips_not_rows() -> None:
@@ -173,16 +190,22 @@ def test_decide_by_hand() -> None:
     beta = np.zeros(len(FEATURES))
     beta[0] = 10.0
     beta[CURVED] = 2.0  # willingness 0.2 log-time for curved
-    beta[FEATURES.index("lanes=three")] = 0.1  # 0.01: indifferent
+    beta[FEATURES.index("lanes=three")] = 0.1  # 0.01
+    covariance = np.eye(len(FEATURES)) * 1e-4  # standard errors 0.01 ...
+    covariance[FEATURES.index("traffic=high"), FEATURES.index("traffic=high")] = 4.0  # ... but 2 for traffic
     resamples = np.tile(beta, (100, 1))
     resamples[:5, FEATURES.index("traffic=high")] = 3.0
     resamples[5:50, FEATURES.index("traffic=high")] = -3.0  # low strictly ahead in 45 %, tied in 50 %
-    preferences, confidence, reasons, priorities = decide(beta, resamples, informative, 50, config)
+    preferences, confidence, reasons, priorities = decide(beta, covariance, resamples, informative, 50, config)
+    # Road type: bound (2 + 1.28 x 0.01) / 10 > 0.05, so not indifferent; every resample and the
+    # normal approximation (z = 200) put curved ahead.
     assert preferences["road_type"] == "curved" and confidence["road_type"] == 1.0
-    assert preferences["lanes"] == NO_PREFERENCE and confidence["lanes"] == 1.0
+    # Lanes: the largest contrast is three vs two, (0.1 + 1.28 x sqrt(2) x 0.01) / 10 = 0.0118 <= 0.05.
+    assert preferences["lanes"] == NO_PREFERENCE and confidence["lanes"] == 0.9
     assert preferences["complexity"] == UNKNOWN and "0 trips had alternatives differing" in reasons["complexity"]
-    # The full fit ties low and high (weight 0) and no value is ahead in 90 % of the resamples: unknown.
-    assert preferences["traffic"] == UNKNOWN and "below 0.9" in reasons["traffic"]
+    # Traffic: 1.28 x 2 / 10 = 0.26, so not indifferent either; low and high tie in the full fit and
+    # low is ahead in only 45 % of the resamples: unknown.
+    assert preferences["traffic"] == UNKNOWN and "0.45 below 0.9" in reasons["traffic"]
     assert priorities == ("road_type",)  # 0.2 >= 0.15
 
 
@@ -190,7 +213,8 @@ def test_a_negative_time_weight_is_never_no_preference() -> None:
     config = RouteChoiceConfig(min_trips=1, min_informative_trips=1)
     beta = np.zeros(len(FEATURES))
     beta[0] = -1.0
-    preferences, _, _, _ = decide(beta, np.tile(beta, (20, 1)), dict.fromkeys(("road_type", "lanes", "complexity", "traffic"), 9), 9, config)
+    informative = dict.fromkeys(("road_type", "lanes", "complexity", "traffic"), 9)
+    preferences, _, _, _ = decide(beta, np.eye(len(FEATURES)) * 1e-6, np.tile(beta, (20, 1)), informative, 9, config)
     assert NO_PREFERENCE not in preferences.values()
 
 
