@@ -77,6 +77,7 @@ strongest first.
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
@@ -85,6 +86,7 @@ from typing import Any
 
 import numpy as np
 
+from models.atomic_write import write_atomic
 from models.behaviour import BehaviourThresholds, Traversals, classify_traversals
 from models.errors import TrajectoryError, UnreachableError
 from models.network import RoadNetwork
@@ -311,6 +313,39 @@ class OccupancyLog:
         self.travel_time = None if travel_time is None else np.asarray(travel_time, dtype=np.float32)
         self.high_occupancy = high_occupancy
 
+    def save(self, path: str | Path) -> Path:
+        """Write the log as .npz (``times``, ``occupancy`` and, when present, ``travel_time``), atomically."""
+        arrays = {"times": self.times, "occupancy": self.occupancy}
+        if self.travel_time is not None:
+            arrays["travel_time"] = self.travel_time
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        write_atomic(Path(path), buffer.getvalue())
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path, num_edges: int | None = None) -> "OccupancyLog":
+        """Read a log written by :meth:`save`; TrajectoryError (with the fix) when it is not one or,
+        given ``num_edges``, holds another number of edges than the network."""
+        path = Path(path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: np.asarray(data[k]) for k in data.files}
+        except FileNotFoundError:
+            raise TrajectoryError(f"traffic log {path} does not exist") from None
+        except (OSError, ValueError) as exc:
+            raise TrajectoryError(f"traffic log {path} is not an .npz written by OccupancyLog.save: {exc}") from None
+        if "times" not in arrays or "occupancy" not in arrays:
+            raise TrajectoryError(f"traffic log {path} lacks {'times' if 'times' not in arrays else 'occupancy'}; "
+                                  "write it with OccupancyLog.save")
+        if num_edges is not None and (arrays["occupancy"].ndim != 2 or arrays["occupancy"].shape[1] != num_edges):
+            raise TrajectoryError(f"traffic log {path} has occupancy of shape {arrays['occupancy'].shape}, but the network "
+                                  f"has {num_edges} edges; use a log recorded on this network")
+        try:
+            return cls(arrays["times"], arrays["occupancy"], travel_time=arrays.get("travel_time"))
+        except ValueError as exc:
+            raise TrajectoryError(f"traffic log {path}: {exc}") from None
+
     def travel_time_at(self, time_s: float) -> np.ndarray | None:
         """(E,) travel times of the log row held at ``time_s``; None without a travel-time log or before it."""
         row = int(np.searchsorted(self.times, time_s, side="right")) - 1
@@ -474,6 +509,8 @@ def candidate_alternatives(network: RoadNetwork, k: int) -> AlternativesFn:
     base = Snapshot.free_flow(network)
 
     def alternatives(first_edge: int, last_edge: int, edge_time: np.ndarray) -> list[np.ndarray]:
+        if first_edge == last_edge:  # a round trip back onto its first edge: no route between to compare
+            return []
         base.travel_time = np.asarray(edge_time, np.float32)
         try:
             return [path.edges for path in generator.candidates_between_edges(first_edge, last_edge, base, k)]

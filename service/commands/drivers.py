@@ -1,7 +1,7 @@
 """``edgeroute drivers``: synthetic driving histories from SUMO, and driver profiles from histories.
 
     edgeroute drivers simulate --scenario DIR --drivers N --hours H --seed S --out DIR
-    edgeroute drivers profile --trajectories FILE --scenario DIR [--json]
+    edgeroute drivers profile --trajectories FILE --scenario DIR [--json] [--traffic-log FILE.npz] [--method M]
 
 ``simulate`` writes ``<out>/<driver>.csv`` (the trajectory format of docs/trajectories.md) and
 ``<out>/<driver>.truth.json`` (the hidden preference vector, behaviour model and per-traversal
@@ -38,6 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     profile.add_argument("--trajectories", type=Path, required=True, metavar="FILE", help="CSV or JSON Lines history")
     profile.add_argument("--scenario", type=Path, required=True, metavar="DIR", help="scenario folder whose network the history drove")
     profile.add_argument("--json", action="store_true", help="print the profile and parse report as JSON")
+    profile.add_argument("--traffic-log", type=Path, metavar="FILE",
+                         help="per-edge occupancy (and travel time) over the history's clock, an .npz of OccupancyLog.save; "
+                              "without it route choice leaves traffic unknown")
     profile.add_argument("--method", choices=("route-choice", "normal-share"), default="route-choice",
                          help="which method's answer the profile gives (default route-choice; the other is shown beside it)")
     profile.add_argument("--min-usable-share", type=float, default=0.5, metavar="S",
@@ -68,7 +71,7 @@ def run_simulate(args: argparse.Namespace) -> int:
 
 
 def run_profile(args: argparse.Namespace) -> int:
-    from models.profiling import ProfilingConfig, profile_trajectory_file
+    from models.profiling import OccupancyLog, ProfilingConfig, profile_trajectory_file
     from simulator_bridge.scenario import Scenario
 
     if not 0.0 <= args.min_usable_share <= 1.0:
@@ -76,8 +79,9 @@ def run_profile(args: argparse.Namespace) -> int:
     config = ProfilingConfig(method=args.method, min_usable_share=args.min_usable_share)
     scenario = Scenario.load(args.scenario)
     network = scenario.network
+    traffic = None if args.traffic_log is None else OccupancyLog.load(args.traffic_log, network.num_edges)
     try:
-        profile, report = profile_trajectory_file(args.trajectories, network, config=config)
+        profile, report = profile_trajectory_file(args.trajectories, network, traffic, config=config)
     except IsADirectoryError:
         raise EdgerouteError(f"--trajectories {args.trajectories} is a folder; give one driver's CSV or JSON Lines file") from None
     if args.json:

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from models.behaviour import classify_traversals
+from models.errors import TrajectoryError
 from models.network import RoadNetwork
 from models.preferences import VOCABULARY, PreferenceVector
 from models.profiling import (
@@ -301,3 +302,17 @@ def test_occupancy_log_lookup() -> None:
     assert list(got) == [-1, 1, 1, 0, 1]
     with pytest.raises(ValueError, match="increase"):
         OccupancyLog(np.array([1.0, 1.0]), np.zeros((2, 2)))
+
+
+def test_occupancy_log_saves_and_loads(tmp_path: Path) -> None:
+    log = OccupancyLog(np.array([0.0, 60.0]), np.array([[0.1, 0.9], [0.5, 0.2]]), travel_time=np.array([[5.0, 9.0], [6.0, 7.0]]))
+    again = OccupancyLog.load(log.save(tmp_path / "log.npz"), num_edges=2)
+    np.testing.assert_array_equal(again.occupancy, log.occupancy)
+    assert again.travel_time_at(61.0).tolist() == [6.0, 7.0] and again.travel_time_at(-1.0) is None
+    with pytest.raises(TrajectoryError, match="network has 3 edges"):
+        OccupancyLog.load(tmp_path / "log.npz", num_edges=3)
+    (tmp_path / "bad.npz").write_text("not a zip")
+    with pytest.raises(TrajectoryError, match="not an .npz"):
+        OccupancyLog.load(tmp_path / "bad.npz")
+    with pytest.raises(TrajectoryError, match="does not exist"):
+        OccupancyLog.load(tmp_path / "missing.npz")

@@ -247,3 +247,13 @@ def test_indifferent_attributes_do_not_count_in_the_cosine() -> None:
     assert vector is not None and vector.indifferent == ("lanes", "traffic") and vector.road_type == "curved"
     everything = dict.fromkeys(("road_type", "lanes", "complexity", "traffic"), NO_PREFERENCE)
     assert DriverProfile(preferences=everything, confidence={}, traversals=0, normal_share=0.0, counts={}).to_preference_vector() is None
+
+
+def test_a_round_trip_onto_its_first_edge_has_no_alternative() -> None:
+    from models.profiling import candidate_alternatives
+
+    net = ladder_network()
+    alternatives = candidate_alternatives(net, 4)
+    assert alternatives(0, 0, net.free_flow_time) == []
+    routes = alternatives(0, 6, net.free_flow_time)
+    assert routes and all(r[0] == 0 and r[-1] == 6 for r in routes)

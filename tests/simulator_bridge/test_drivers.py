@@ -15,7 +15,7 @@ import pytest
 
 from models.behaviour import BehaviourThresholds, classify_traversals
 from models.preferences import ATTRIBUTES, VOCABULARY
-from models.profiling import NORMAL_SHARE, UNKNOWN, ProfilingConfig, profile_trajectory_file
+from models.profiling import NORMAL_SHARE, UNKNOWN, OccupancyLog, ProfilingConfig, profile_trajectory_file
 from models.trajectory import read_trajectories
 from service.cli import main
 from simulator_bridge.drivers import (
@@ -205,7 +205,7 @@ HEADER = ("timestamp,longitudinal_position,lateral_position,longitudinal_acceler
           "time_headway,longitudinal_speed,edge\n")
 
 
-def test_profile_exits_nonzero_when_few_rows_are_usable(tmp_path: Path, default_scenario_dir: Path,
+def test_profile_exits_nonzero_when_few_rows_are_usable(tmp_path: Path, default_scenario_dir: Path, network,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
     # 2 usable rows of 10 (20 %): under the default 50 %, refused with the bad lines named.
     mostly_bad = tmp_path / "mostly-bad.csv"
@@ -220,6 +220,15 @@ def test_profile_exits_nonzero_when_few_rows_are_usable(tmp_path: Path, default_
     assert data["report"]["usable_rows"] == 2 and data["profile"]["method"] == "route-choice"
     code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "2"])
     _one_line_error(capsys, code, "--min-usable-share")
+    log = OccupancyLog(np.array([0.0]), np.zeros((1, 3))).save(tmp_path / "three-edges.npz")
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1", "--traffic-log", str(log)])
+    _one_line_error(capsys, code, "has occupancy of shape (1, 3)")
+    # A log of this network is a traffic source: traffic is no longer unknown for want of one.
+    good = OccupancyLog(np.array([0.0]), np.zeros((1, network.num_edges))).save(tmp_path / "log.npz")
+    assert main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1",
+                 "--traffic-log", str(good), "--json"]) == 0
+    reasons = json.loads(capsys.readouterr().out)["profile"]["reasons"]
+    assert "no traffic source" not in reasons["traffic"] and "only 0 usable trips" in reasons["traffic"]
 
 
 def test_profile_command_starts_without_torch(tmp_path: Path, default_scenario_dir: Path) -> None:
