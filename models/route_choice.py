@@ -1,8 +1,9 @@
 """Preferences from revealed route choice: a path-size logit over route attributes, fitted per driver.
 
 Every trip of a history is a choice: the route driven against the alternatives the driver had
-between the same two junctions (the K candidates of ``models.paths`` under that time's travel
-times, plus the driven route when it is not among them). A route's utility is
+from the same first edge to the same last edge (the K candidates of ``models.paths`` under
+free-flow and under that time's travel times, plus the driven route when it is not among them).
+A route's utility is
 
     V = b_time * (-log(F / F_min)) + b_delay * (-(log(T / F) - min log(T / F)))
         + b_ps * log(PS) + sum over attribute values v of b_v * share_v
@@ -14,7 +15,8 @@ each attribute is the reference, b = 0). Free-flow time and congestion delay hav
 their own: drivers differ in how much they know of, and avoid, the traffic of the moment.
 The weights are fitted by maximum likelihood with a small ridge term (multinomial logit). A
 value's weight divided by b_time is the log-time the driver trades for driving the whole route
-on it (its *willingness*). Confidence comes from a bootstrap over trips. The design argument is in
+on it (its *willingness*). Confidence comes from a bootstrap over trips and the fit's covariance,
+"no preference" from an equivalence bound on the willingness. The design argument is in
 docs/trajectories.md §4b.
 """
 
