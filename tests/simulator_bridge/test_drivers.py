@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,7 @@ import pytest
 
 from models.behaviour import BehaviourThresholds, classify_traversals
 from models.preferences import ATTRIBUTES, VOCABULARY
-from models.profiling import UNKNOWN, profile_trajectory_file
+from models.profiling import NORMAL_SHARE, UNKNOWN, OccupancyLog, ProfilingConfig, profile_trajectory_file
 from models.trajectory import read_trajectories
 from service.cli import main
 from simulator_bridge.drivers import (
@@ -123,7 +125,9 @@ def test_history_round_trips_to_the_hidden_preferences(simulated: Path, network)
     correct_labels = total_labels = 0
     for i in range(DRIVERS):
         truth = load_truth(simulated / f"driver{i:02d}.truth.json")
-        profile, _ = profile_trajectory_file(simulated / f"driver{i:02d}.csv", network)
+        # These drivers show their preference in how they drive, not where (SUMO routes them by
+        # time): the paper's normal-share rule is what can recover it.
+        profile, _ = profile_trajectory_file(simulated / f"driver{i:02d}.csv", network, config=ProfilingConfig(method=NORMAL_SHARE))
         for attribute in MAP_ATTRIBUTES:
             if profile.preferences[attribute] != UNKNOWN and profile.confidence[attribute] >= STRONG_CONFIDENCE:
                 strong += 1
@@ -195,6 +199,46 @@ def test_profile_fails_cleanly_on_bad_files(tmp_path: Path, default_scenario_dir
     _one_line_error(capsys, code)
     code = main(["drivers", "profile", "--trajectories", str(all_bad), "--scenario", str(tmp_path / "nowhere")])
     _one_line_error(capsys, code, "does not exist")
+
+
+HEADER = ("timestamp,longitudinal_position,lateral_position,longitudinal_acceleration,lateral_acceleration,"
+          "time_headway,longitudinal_speed,edge\n")
+
+
+def test_profile_exits_nonzero_when_few_rows_are_usable(tmp_path: Path, default_scenario_dir: Path, network,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    # 2 usable rows of 10 (20 %): under the default 50 %, refused with the bad lines named.
+    mostly_bad = tmp_path / "mostly-bad.csv"
+    rows = [f"{t},0,0,0,0,,{'fast' if t >= 2 else 1},J1_5toJ1_4" for t in range(10)]
+    mostly_bad.write_text(HEADER + "\n".join(rows) + "\n")
+    scenario = ["--scenario", str(default_scenario_dir)]
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario])
+    _one_line_error(capsys, code, "only 20.00% of the rows are usable", "line 4", "line 5")
+    # A lower share lets it through: the profile is all unknown, but it is made.
+    assert main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["report"]["usable_rows"] == 2 and data["profile"]["method"] == "route-choice"
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "2"])
+    _one_line_error(capsys, code, "--min-usable-share")
+    log = OccupancyLog(np.array([0.0]), np.zeros((1, 3))).save(tmp_path / "three-edges.npz")
+    code = main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1", "--traffic-log", str(log)])
+    _one_line_error(capsys, code, "has occupancy of shape (1, 3)")
+    # A log of this network is a traffic source: traffic is no longer unknown for want of one.
+    good = OccupancyLog(np.array([0.0]), np.zeros((1, network.num_edges))).save(tmp_path / "log.npz")
+    assert main(["drivers", "profile", "--trajectories", str(mostly_bad), *scenario, "--min-usable-share", "0.1",
+                 "--traffic-log", str(good), "--json"]) == 0
+    reasons = json.loads(capsys.readouterr().out)["profile"]["reasons"]
+    assert "no traffic source" not in reasons["traffic"] and "only 0 usable trips" in reasons["traffic"]
+
+
+def test_profile_command_starts_without_torch(tmp_path: Path, default_scenario_dir: Path) -> None:
+    history = tmp_path / "two-rows.csv"
+    history.write_text(HEADER + "0,0,0,0,0,,1,J1_5toJ1_4\n1,1,0,0,0,,1,J1_5toJ1_4\n")
+    script = ("import sys; from service.cli import main; "
+              f"code = main(['drivers', 'profile', '--trajectories', {str(history)!r}, '--scenario', {str(default_scenario_dir)!r}]); "
+              "print('exit', code, 'torch' in sys.modules, 'libsumo' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    assert done.stdout.strip().splitlines()[-1] == "exit 0 False False", done.stdout + done.stderr
 
 
 def test_truth_files_are_written_whole_and_readable_by_others(tmp_path: Path) -> None:
