@@ -6,7 +6,7 @@ STAMP := $(VENV)/.stamp-installed
 DEFAULT_SCENARIO := scenarios/default
 PERIOD ?= afternoon
 
-.PHONY: run test bench scenario redis-server clean-scenarios
+.PHONY: run test bench scenario redis-server chromium clean-scenarios
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,15 +25,22 @@ redis-server:
 	  echo "installing Debian's redis-server"; \
 	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq redis-server >/dev/null; }
 
+# The browser tests (tests/service/test_ui_browser.py) and bench/ui.py drive Debian's chromium
+# through Playwright, which never downloads a browser of its own.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "installing Debian's chromium"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+
 run: $(DEFAULT_SCENARIO)/scenario.json
 	EDGEROUTE_SCENARIO_DIR=$(DEFAULT_SCENARIO) EDGEROUTE_PERIOD=$(PERIOD) $(BIN)/edgeroute serve
 
-test: $(DEFAULT_SCENARIO)/scenario.json redis-server
+test: $(DEFAULT_SCENARIO)/scenario.json redis-server chromium
 	$(BIN)/python -m pytest -q
 
 # Benchmarks write JSON under bench/ (figures quoted in README.md). The first run builds the LuST crop
 # and full-map scenarios under scenarios/bench-* from ../shared/data/lust, which takes a while.
-bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
+bench: $(DEFAULT_SCENARIO)/scenario.json redis-server chromium
 	$(BIN)/python bench/foundation.py --out bench/foundation.json
 	$(BIN)/python bench/planner.py
 	$(BIN)/python bench/training.py
@@ -41,6 +48,7 @@ bench: $(DEFAULT_SCENARIO)/scenario.json redis-server
 	$(BIN)/python bench/overload.py
 	$(BIN)/python bench/faults.py
 	$(BIN)/python bench/drivers.py
+	$(BIN)/python bench/ui.py
 	$(BIN)/python bench/drivers_sumo.py --hours 8
 	$(BIN)/python bench/drivers_sumo.py --hours 24 --periods morning afternoon evening --out bench/drivers_sumo_allday.json
 	# Closed loop, one seed (about 5 minutes; docs/closed-loop.md gives the full run's command).

@@ -37,7 +37,7 @@ from service.live_state import BusFollower, LiveState
 from service.metrics import Metrics
 from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
-from service.routers import drivers, models as models_router, ops, routes, vehicles
+from service.routers import drivers, models as models_router, ops, routes, ui, vehicles
 from service.settings import Settings, load_settings
 from service.vehicles import VehicleRuntime
 from service.stores.base import BundleConflictError, BundleRecord
@@ -412,6 +412,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Added first, so it runs inside the body limit, whose status counts then include its 503s.
     app.add_middleware(AdmissionMiddleware, limit=settings.max_in_flight)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, max_upload_bytes=settings.max_upload_bytes)
-    for module in (routes, drivers, vehicles, models_router, ops):
+    for module in (routes, drivers, vehicles, models_router, ops, ui):
         app.include_router(module.router)
+    app.mount("/ui/static", ui.static_files(), name="ui-static")
     return app

@@ -63,6 +63,19 @@ class SnappedPublic(_Response):
     lat: float | None
 
 
+Attribute = Literal["road_type", "lanes", "complexity", "traffic"]
+
+
+class PreferencesCreate(_Request):
+    """An explicit preference vector p and the attributes the driver prioritises."""
+
+    road_type: Literal["straight", "curved"]
+    lanes: Literal["one", "two", "three"]
+    complexity: Literal["simple", "complex"]
+    traffic: Literal["low", "high"]
+    priorities: list[Attribute] = Field(default_factory=list, max_length=4)
+
+
 # ---- routes ------------------------------------------------------------------------------------
 
 
@@ -77,6 +90,9 @@ class RouteCreate(_Request):
     """Registers the route as this vehicle's trip, for telemetry and re-plans."""
     k: StrictInt | None = Field(default=None, ge=1, le=8)
     """Candidate paths to score (the node's default when absent); a JSON integer, not true or "3"."""
+    preferences: PreferencesCreate | None = None
+    """An operator's what-if: plan as for a driver with this explicit vector (operator keys only,
+    and with neither ``driver_id`` nor ``vehicle_id``); nothing is stored."""
 
 
 class RouteGeometry(_Response):
@@ -141,18 +157,6 @@ class RoutePublic(_Response):
 
 
 # ---- drivers ------------------------------------------------------------------------------------
-
-Attribute = Literal["road_type", "lanes", "complexity", "traffic"]
-
-
-class PreferencesCreate(_Request):
-    """An explicit preference vector p and the attributes the driver prioritises."""
-
-    road_type: Literal["straight", "curved"]
-    lanes: Literal["one", "two", "three"]
-    complexity: Literal["simple", "complex"]
-    traffic: Literal["low", "high"]
-    priorities: list[Attribute] = Field(default_factory=list, max_length=4)
 
 
 class PreferencesPublic(_Response):
@@ -275,6 +279,18 @@ class ActivationPublic(_Response):
 # ---- ops --------------------------------------------------------------------------------------
 
 
+class EdgePublic(_Response):
+    """One edge as the operator map draws it."""
+
+    id: str
+    lanes: int
+    speed_limit: float
+    length_m: float
+    signalised: bool
+    shape: list[list[float]]
+    """Polyline of [lon, lat] pairs (``edges_crs`` "lonlat"), or [x, y] metres ("xy")."""
+
+
 class NetworkPublic(_Response):
     fingerprint: str
     mode: Literal["embedded", "edge"]
@@ -284,3 +300,6 @@ class NetworkPublic(_Response):
     bounds_lonlat: list[float] | None
     summary: dict[str, Any]
     junctions: list[dict[str, Any]] | None = None
+    edges_crs: Literal["lonlat", "xy"] | None = None
+    edges: list[EdgePublic] | None = None
+    """Every edge in the network's order, the order of ``GET /v1/state/events``' per-edge arrays."""

@@ -19,7 +19,7 @@ from models.profiling import DriverProfile
 from service.errors import ProblemError
 from service.live_state import StateView
 from service.planner import RoutePlan
-from service.schemas import XY, LonLat
+from service.schemas import XY, LonLat, RouteCreate
 from service.stores.base import ProfileStore, TripStore, bounded
 
 if TYPE_CHECKING:  # service.vehicles imports this module
@@ -89,6 +89,20 @@ def effective_preference(profile: dict[str, Any] | None) -> PreferenceVector | N
     except (PreferenceError, TypeError, KeyError, ValueError) as exc:
         log.warning("ignoring an unusable stored profile of %s: %s", profile.get("driver_id"), exc)
     return None
+
+
+def what_if_preference(is_operator: bool, body: RouteCreate) -> PreferenceVector | None:
+    """The vector of an operator's what-if route (``RouteCreate.preferences``), or None without one.
+
+    Operator keys only: a vehicle key plans for its own driver, whose stored profile decides.
+    """
+    if body.preferences is None:
+        return None
+    if not is_operator:
+        raise ProblemError(403, "only operator keys may plan with a what-if preference vector; leave 'preferences' out", slug="forbidden")
+    if body.driver_id is not None or body.vehicle_id is not None:
+        raise ProblemError(422, "give 'preferences' alone: a what-if route is planned for no stored driver and registers no vehicle", slug="bad-route-query")
+    return PreferenceVector.from_dict(body.preferences.model_dump())
 
 
 async def load_profile(profiles: ProfileStore, driver_id: str | None, degraded: list[str], timeout_s: float) -> dict[str, Any] | None:

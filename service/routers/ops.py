@@ -1,14 +1,16 @@
-"""Operations: the network description, liveness, readiness and Prometheus metrics (no key needed)."""
+"""Operations: the network description, the live state's stream, liveness, readiness and Prometheus
+metrics (no key needed: none of it names a vehicle or a driver)."""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 
 from service.deps import MetricsDep, Resources, ResourcesDep
 from service.errors import problem_response
+from service.mapview import edge_listing, state_events
 from service.schemas import NetworkPublic
 
 router = APIRouter(tags=["ops"])
@@ -20,6 +22,7 @@ async def network_info(
     # only the bundle holds.
     resources: ResourcesDep,
     junctions: Annotated[bool, Query(description="also list every junction id with its position")] = False,
+    edges: Annotated[bool, Query(description="also list every edge with its lanes, speed limit and shape")] = False,
 ) -> dict[str, Any]:
     network = resources.network
     x0, y0, x1, y1 = network.bounds()
@@ -45,7 +48,30 @@ async def network_info(
             for entry, a, b in zip(listing, lon.tolist(), lat.tolist()):
                 entry["lon"], entry["lat"] = round(a, 7), round(b, 7)
         body["junctions"] = listing
+    if edges:
+        shapes = edge_listing(network)
+        body["edges_crs"], body["edges"] = shapes["crs"], shapes["edges"]
     return body
+
+
+@router.get(
+    "/v1/state/events",
+    summary="Server-Sent Events: the live state the node plans on, a frame a second",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def state_stream(
+    # The whole bundle: a frame reports the live state and, when it is stale, the bridge's status.
+    resources: ResourcesDep,
+) -> StreamingResponse:
+    """Each ``event: state`` carries the state's age and stale flag and, when the snapshot is new,
+    per-edge occupancy, speed over the limit and signal phase in ``/v1/network?edges=true`` order."""
+
+    def bridge_status() -> str | None:
+        return resources.bridge.status if resources.bridge is not None else None
+
+    stream = state_events(resources.live, resources.settings.state_event_interval_s, bridge_status)
+    return StreamingResponse(stream, media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
 @router.get("/healthz", summary="Liveness: the process answers")

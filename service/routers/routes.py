@@ -29,7 +29,7 @@ from service.deps import (
 from service.errors import ProblemError
 from service.ownership import check_driver, driver_of_registered, use_vehicle
 from service.schemas import RouteCreate, RoutePublic
-from service.trips import effective_preference, load_profile, register_trip, resolve_location, route_public
+from service.trips import effective_preference, load_profile, register_trip, resolve_location, route_public, what_if_preference
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 
@@ -63,6 +63,7 @@ async def create_route(
         # Its client gave up while it waited (an overloaded node): planning it would only take the
         # CPU from requests whose clients still wait. Nobody reads this answer.
         raise ProblemError(499, "the client closed the connection before its route was planned", slug="client-gone")
+    what_if = what_if_preference(principal.is_operator, body)
     driver_id = check_driver(principal, body.driver_id)
     source, source_info = resolve_location(network, body.source, settings.max_snap_distance_m)
     destination, destination_info = resolve_location(network, body.destination, settings.max_snap_distance_m)
@@ -80,7 +81,7 @@ async def create_route(
             driver_id = driver_of_registered(owner, body.vehicle_id, driver_id)
             trip_of = body.vehicle_id
     profile = await load_profile(profiles, driver_id, degraded, timeout)
-    preference = effective_preference(profile)
+    preference = what_if or effective_preference(profile)
     view = live.view()
     if not view.live:
         degraded.append("no live state yet: free-flow travel times")
