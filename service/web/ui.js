@@ -19,7 +19,8 @@
     ready: null,
     network: null,
     crs: "lonlat",
-    stats: { edges: 0, drawnEdges: 0, firstDrawMs: null, lastDrawMs: null, draws: 0, frames: 0, edgeFrames: 0, lastFrameAt: null },
+    // firstDrawMs: performance.now() (ms since navigation) when the network was first drawn in full.
+    stats: { edges: 0, drawnEdges: 0, firstDrawMs: null, firstDrawDurationMs: null, lastDrawMs: null, maxDrawMs: 0, sumDrawMs: 0, draws: 0, frames: 0, edgeFrames: 0, lastFrameAt: null },
     state: null,
     route: null, // {request, response, drawnEdges}
     highlight: null,
@@ -173,10 +174,11 @@
     drawSignals();
     drawRoute();
     drawPoints();
-    ui.stats.drawnEdges = drawn;
-    ui.stats.lastDrawMs = performance.now() - started;
-    ui.stats.draws++;
-    if (ui.stats.firstDrawMs === null) ui.stats.firstDrawMs = performance.now();
+    const st = ui.stats, took = performance.now() - started;
+    st.drawnEdges = drawn;
+    st.lastDrawMs = took; st.sumDrawMs += took; st.maxDrawMs = Math.max(st.maxDrawMs, took);
+    st.draws++;
+    if (st.firstDrawMs === null) { st.firstDrawMs = performance.now(); st.firstDrawDurationMs = took; }
   }
 
   function drawSignals() {

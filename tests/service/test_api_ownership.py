@@ -287,6 +287,8 @@ NEITHER: dict[tuple[str, str], str] = {
     ("POST", "/v1/models/{bundle_id}/rollback"): "operators only: test_api_models.py",
     ("POST", "/v1/models/{bundle_id}/deactivate"): "operators only: test_api_models.py",
     ("GET", "/v1/network"): "public",
+    ("GET", "/v1/state/events"): "public, as /readyz and /metrics: test_api_ui.py",
+    ("GET", "/ui"): "public: the page holds no key, its calls take the key typed into it (test_ui_browser.py)",
     ("GET", "/healthz"): "public",
     ("GET", "/readyz"): "public",
     ("GET", "/metrics"): "public",

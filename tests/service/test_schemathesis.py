@@ -3,7 +3,8 @@ type documented (problem+json), 405s that name the allowed methods, responses th
 
 ``positive_data_acceptance`` is left out: a schema-valid request may still name a junction that is
 not on this network or a vehicle another key holds, which no schema can say, and those get a 4xx.
-``/readyz`` is left out: the run's own operator calls deactivate and delete models, and a node
+``/v1/state/events`` is left out: it streams for as long as its client listens, so no call to it
+ends (tests/service/test_api_ui.py reads it). ``/readyz`` is left out: the run's own operator calls deactivate and delete models, and a node
 without a generic model answers its documented 503 there (tests/service/test_api_routes.py checks it).
 """
 
@@ -46,7 +47,7 @@ def test_schemathesis_finds_nothing_in_a_bounded_run(default_scenario_dir_settin
         try:
             run = subprocess.run(
                 [str(SCHEMATHESIS if SCHEMATHESIS.is_file() else shutil.which("schemathesis")), "run", f"{server.url}/openapi.json",
-                 "--max-examples", "6", "--seed", "1", "--exclude-path", "/readyz", "-H", f"Authorization: Bearer {OPERATOR_KEY}",
+                 "--max-examples", "6", "--seed", "1", "--exclude-path", "/readyz", "--exclude-path", "/v1/state/events", "-H", f"Authorization: Bearer {OPERATOR_KEY}",
                  "--checks", "all", "--exclude-checks", "positive_data_acceptance", "--no-color"],
                 capture_output=True, text=True, timeout=240,
             )  # fmt: skip
