@@ -34,6 +34,7 @@ from service.deps import KeyRing, Resources
 from service.errors import ProblemError, install_error_handlers, problem_response
 from service.jobs import JobRunner
 from service.live_state import BusFollower, LiveState
+from service.mapview import edge_listing
 from service.metrics import Metrics
 from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
@@ -274,6 +275,8 @@ async def open_resources(settings: Settings) -> Resources:
             Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice
         )
         live = LiveState(network, stale_after_s=settings.stale_after_s)
+        # The operator map's edge listing, built now so that no page load waits for it.
+        await asyncio.to_thread(edge_listing, network)
         watcher = RegistryWatcher(stores.registry, network, planner, live.snapshot, poll_s=settings.registry_poll_s)
         metrics = Metrics(live.age, lambda: live.stale)
         holder: dict[str, Resources] = {}

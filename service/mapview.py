@@ -2,7 +2,9 @@
 
 ``edge_listing`` is the ``edges`` block of ``GET /v1/network?edges=true``: per edge its id, lanes,
 speed limit, whether a signal controls it, and its polyline in lon/lat (or the net's x/y metres when
-the network has no geo-reference). It is built once per network and kept, since it never changes.
+the network has no geo-reference). It never changes, so it is built once per network and kept as
+JSON text (``with_edges`` splices it into the answer): encoding and validating thousands of
+polylines on every page load would take longer than the page's whole draw.
 
 ``state_frame`` is one event of ``GET /v1/state/events``: the state's age, stale flag and sequence
 number, and, when the snapshot is new to the stream, per edge (in ``edge_listing``'s order) the
@@ -27,12 +29,12 @@ from service.live_state import LiveState
 #: Decimal places of the lon/lat of an edge's shape points: 1e-6 degrees is about 0.1 m.
 LONLAT_DECIMALS = 6
 
-_listings: dict[int, tuple[RoadNetwork, dict[str, Any]]] = {}
+_listings: dict[int, tuple[RoadNetwork, bytes]] = {}
 _listings_lock = threading.Lock()
 
 
-def edge_listing(network: RoadNetwork) -> dict[str, Any]:
-    """``{"crs": "lonlat" | "xy", "edges": [...]}`` for ``network`` (cached per network object)."""
+def edge_listing(network: RoadNetwork) -> bytes:
+    """``"edges_crs": ..., "edges": [...]`` (JSON object members) for ``network``, cached per network object."""
     with _listings_lock:
         cached = _listings.get(id(network))
         if cached is not None and cached[0] is network:
@@ -61,12 +63,18 @@ def edge_listing(network: RoadNetwork) -> dict[str, Any]:
             network.edge_ids, network.lanes, network.speed_limit, network.length, network.signalised, split
         )
     ]
-    listing = {"crs": crs, "edges": edges}
+    listing = json.dumps({"edges_crs": crs, "edges": edges}, separators=(",", ":"), allow_nan=False)[1:-1].encode()
     with _listings_lock:
         if len(_listings) >= 4:  # a process serves one network; tests and benches make a few
             _listings.clear()
         _listings[id(network)] = (network, listing)
     return listing
+
+
+def with_edges(body: dict[str, Any], network: RoadNetwork) -> bytes:
+    """The JSON of ``body`` (a ``NetworkPublic`` without edges) with the network's edge listing added."""
+    head = json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+    return head[:-1] + b"," + edge_listing(network) + b"}"
 
 
 def state_frame(live: LiveState, *, with_edges: bool, bridge_status: str | None = None) -> dict[str, Any]:

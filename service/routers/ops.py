@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response, Streami
 
 from service.deps import MetricsDep, Resources, ResourcesDep
 from service.errors import problem_response
-from service.mapview import edge_listing, state_events
+from service.mapview import state_events, with_edges
 from service.schemas import NetworkPublic
 
 router = APIRouter(tags=["ops"])
@@ -23,7 +23,7 @@ async def network_info(
     resources: ResourcesDep,
     junctions: Annotated[bool, Query(description="also list every junction id with its position")] = False,
     edges: Annotated[bool, Query(description="also list every edge with its lanes, speed limit and shape")] = False,
-) -> dict[str, Any]:
+) -> dict[str, Any] | Response:
     network = resources.network
     x0, y0, x1, y1 = network.bounds()
     lonlat = None
@@ -49,8 +49,8 @@ async def network_info(
                 entry["lon"], entry["lat"] = round(a, 7), round(b, 7)
         body["junctions"] = listing
     if edges:
-        shapes = edge_listing(network)
-        body["edges_crs"], body["edges"] = shapes["crs"], shapes["edges"]
+        # Prebuilt JSON (service.mapview): the listing is the same on every call.
+        return Response(with_edges(body, network), media_type="application/json")
     return body
 
 

@@ -11,7 +11,8 @@
   const RAMP = ["#1a9850", "#66bd63", "#a6d96a", "#d9ef8b", "#fee08b", "#fdae61", "#f46d43", "#d73027", "#a50026"];
   const NO_DATA = "#b8bec9";
   const SIGNAL_COLOURS = { 0: "#d73027", 1: "#f5b800", 2: "#1a9850" };
-  const CANDIDATE_COLOURS = ["#7b3294", "#e66101", "#0571b0", "#008837", "#c51b7d", "#5e3c99", "#b35806", "#2c7bb6"];
+  // Off the traffic ramp, so a candidate never reads as a road's colour.
+  const CANDIDATE_COLOURS = ["#7b3294", "#c51b7d", "#0aa5c0", "#6b4423", "#333333", "#e7298a", "#1b9e9e", "#8c6bb1"];
   const ROUTE_COLOUR = "#1f4fd1";
   const STREAM_SILENT_MS = 3500; // no frame for this long: the stream is down, so the state is unknown
 
@@ -19,8 +20,9 @@
     ready: null,
     network: null,
     crs: "lonlat",
-    // firstDrawMs: performance.now() (ms since navigation) when the network was first drawn in full.
-    stats: { edges: 0, drawnEdges: 0, firstDrawMs: null, firstDrawDurationMs: null, lastDrawMs: null, maxDrawMs: 0, sumDrawMs: 0, draws: 0, frames: 0, edgeFrames: 0, lastFrameAt: null },
+    // *Ms: performance.now() (ms since navigation) when the script started, the network was parsed,
+    // and the network was first drawn in full.
+    stats: { scriptStartMs: performance.now(), networkParsedMs: null, edges: 0, drawnEdges: 0, firstDrawMs: null, firstDrawDurationMs: null, lastDrawMs: null, maxDrawMs: 0, sumDrawMs: 0, draws: 0, frames: 0, edgeFrames: 0, lastFrameAt: null },
     state: null,
     route: null, // {request, response, drawnEdges}
     highlight: null,
@@ -367,6 +369,7 @@
     ui.highlight = null;
     showRoute(ui.route.response);
     draw();
+    loadMetrics(); // this route is in the counts now
   }
 
   function fmt(v, digits = 1) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
@@ -520,6 +523,7 @@
     const response = await call("v1/network?edges=true", {}, "network-error");
     if (!response) return;
     ui.network = await response.json();
+    ui.stats.networkParsedMs = performance.now();
     ui.crs = ui.network.edges_crs || "lonlat";
     ui.stats.edges = ui.network.edges.length;
     prepareGeometry(ui.network);
