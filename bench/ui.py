@@ -106,6 +106,7 @@ def cold_loads(browser: Any, url: str, loads: int) -> list[dict[str, Any]]:
         )
         document = page.evaluate("() => performance.getEntriesByType('navigation')[0].responseEnd")
         results.append({
+            "load_average_1m": bench_service.load_average()[0],
             "edges_drawn": stats["drawnEdges"],
             "page_received_ms_since_navigation": round(document, 1),
             "script_start_ms_since_navigation": round(stats["scriptStartMs"], 1),

@@ -55,26 +55,27 @@
   ui.project = (p) => toScreen(...toWorld(p));
   ui.unproject = (sx, sy) => fromWorld(...fromScreen(sx, sy));
 
+  // One pass over the shapes for the bounds, one to fill a Float64Array per edge; no per-point
+  // allocation (the full map has tens of thousands of points).
   function prepareGeometry(net) {
     const edges = net.edges;
     let minX = Infinity, minY = Infinity, maxX = -Infinity, maxY = -Infinity;
     for (const e of edges) for (const p of e.shape) {
-      if (p[0] < minX) minX = p[0]; if (p[0] > maxX) maxX = p[0];
-      if (p[1] < minY) minY = p[1]; if (p[1] > maxY) maxY = p[1];
+      const x = p[0], y = p[1];
+      if (x < minX) minX = x; if (x > maxX) maxX = x;
+      if (y < minY) minY = y; if (y > maxY) maxY = y;
     }
     lon0 = (minX + maxX) / 2; lat0 = (minY + maxY) / 2;
     if (ui.crs === "lonlat") { ky = 111320; kx = 111320 * Math.cos(lat0 * Math.PI / 180); }
     world = new Array(edges.length);
     edgeIndex = new Map();
-    edges.forEach((e, i) => {
-      const a = new Float64Array(e.shape.length * 2);
-      e.shape.forEach((p, j) => { const w = toWorld(p); a[2 * j] = w[0]; a[2 * j + 1] = w[1]; });
+    for (let i = 0; i < edges.length; i++) {
+      const shape = edges[i].shape, a = new Float64Array(shape.length * 2);
+      for (let j = 0; j < shape.length; j++) { a[2 * j] = (shape[j][0] - lon0) * kx; a[2 * j + 1] = (shape[j][1] - lat0) * ky; }
       world[i] = a;
-      edgeIndex.set(e.id, i);
-    });
-    const [x0, y0] = toWorld([minX, minY]);
-    const [x1, y1] = toWorld([maxX, maxY]);
-    worldBox = { x0, y0, x1, y1 };
+      edgeIndex.set(edges[i].id, i);
+    }
+    worldBox = { x0: (minX - lon0) * kx, y0: (minY - lat0) * ky, x1: (maxX - lon0) * kx, y1: (maxY - lat0) * ky };
   }
 
   function fitView() {

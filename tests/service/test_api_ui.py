@@ -30,7 +30,7 @@ def test_the_page_and_its_files_come_from_this_node_only(api: Api) -> None:
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     assert "default-src 'self'" in page.headers["content-security-policy"]
     linked = re.findall(r'(?:src|href)="([^"]+)"', page.text)
-    assert sorted(linked) == ["ui/static/ui.css", "ui/static/ui.js"]
+    assert sorted(linked) == ["ui/static/ui.css", "ui/static/ui.js", "v1/network?edges=true"]  # the last preloaded
     for path, kind in (("ui/static/ui.js", "javascript"), ("ui/static/ui.css", "text/css")):
         served = api.client.get(f"/{path}")
         assert served.status_code == 200 and kind in served.headers["content-type"], path
