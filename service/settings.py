@@ -157,6 +157,9 @@ class Settings(BaseSettings):
     """A stream connection that cannot take one message within this long is dropped."""
     sse_keepalive_s: float = Field(default=15.0, gt=0, le=300)
     """Seconds between SSE comment lines that keep idle proxies from closing the stream."""
+    shutdown_grace_s: float = Field(default=5.0, gt=0, le=300)
+    """Seconds ``edgeroute serve`` waits at shutdown for open requests before it cancels them: event
+    streams (a vehicle's, the operator map's) stay open for as long as their client listens."""
     state_event_interval_s: float = Field(default=1.0, ge=0.05, le=60)
     """Seconds between frames of ``GET /v1/state/events`` (the operator map's live overlay)."""
     torch_threads: int = Field(default=1, ge=1, le=64)

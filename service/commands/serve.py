@@ -61,7 +61,10 @@ def run_serve(args: argparse.Namespace) -> int:
             "one process (libsumo allows one simulation per process); set REDIS_URL and run `edgeroute bridge --redis ...`"
         )
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    common = {"host": args.host, "port": args.port, "log_level": args.log_level, "proxy_headers": True}
+    common = {
+        "host": args.host, "port": args.port, "log_level": args.log_level, "proxy_headers": True,
+        "timeout_graceful_shutdown": settings.shutdown_grace_s,
+    }  # fmt: skip
     if args.workers > 1:
         # Each worker process imports the app factory and reads the settings from the environment.
         uvicorn.run("service.app:create_app", factory=True, workers=args.workers, **common)

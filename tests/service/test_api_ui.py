@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import re
+import signal
 import time
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -103,3 +105,25 @@ def test_an_operator_plans_with_a_what_if_vector_and_no_one_else_does(api_factor
         assert_problem(api.client.post("/v1/routes", json=route_body(api, preferences=vector, **extra), headers=OPERATOR), 422)
     twice = {**vector, "priorities": ["lanes", "lanes"]}
     assert_problem(api.client.post("/v1/routes", json=route_body(api, preferences=twice), headers=OPERATOR), 422)
+
+
+def test_serve_stops_within_its_grace_while_a_state_stream_is_open(default_scenario_dir: Path, shipped_dir: Path) -> None:
+    """A page left open must not keep ``edgeroute serve`` from stopping: its stream is cut after the grace."""
+    from simulator_bridge.fleet import ServiceProcess
+
+    env = {
+        "EDGEROUTE_SCENARIO_DIR": str(default_scenario_dir), "EDGEROUTE_BUNDLES_DIR": str(shipped_dir), "EDGEROUTE_BRIDGE": "false",
+        "EDGEROUTE_BUILD_SCENARIO": "false", "EDGEROUTE_SHUTDOWN_GRACE_S": "1", "REDIS_URL": "",
+    }  # fmt: skip
+    with ServiceProcess(env, log_level="info") as node:
+        node.start(ready_timeout_s=120.0, ready_path="/healthz")
+        assert _frames(node.url, 1)[0]["live"] is False
+        with httpx.stream("GET", f"{node.url}/v1/state/events", timeout=10) as open_stream:
+            next(open_stream.iter_lines())
+            assert node.process is not None
+            node.process.terminate()
+            started = time.monotonic()
+            code = node.process.wait(timeout=20)
+        # uvicorn ends by raising the signal it caught again, after a clean shutdown: -15 is its normal exit.
+        assert code in (0, -signal.SIGTERM) and time.monotonic() - started < 15, node.output()
+        assert "Application shutdown complete" in node.output()
