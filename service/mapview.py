@@ -1,10 +1,11 @@
 """What the operator map (``GET /ui``) draws: each edge's geometry, and frames of the live state.
 
 ``edge_listing`` is the ``edges`` block of ``GET /v1/network?edges=true``: per edge its id, lanes,
-speed limit, whether a signal controls it, and its polyline in lon/lat (or the net's x/y metres when
-the network has no geo-reference). It never changes, so it is built once per network and kept as
-JSON text (``with_edges`` splices it into the answer): encoding and validating thousands of
-polylines on every page load would take longer than the page's whole draw.
+speed limit, length, whether a signal controls it, and its polyline in lon/lat (or the net's x/y
+metres when the network has no geo-reference). It is columnar, one array per field in edge order
+and the polylines' points in one flat array, as the state frames are: a browser parses a few long
+arrays several times faster than thousands of small objects. It never changes, so it is built once
+per network and kept as JSON text (``with_edges`` splices it into the answer).
 
 ``state_frame`` is one event of ``GET /v1/state/events``: the state's age, stale flag and sequence
 number, and, when the snapshot is new to the stream, per edge (in ``edge_listing``'s order) the
@@ -34,36 +35,30 @@ _listings_lock = threading.Lock()
 
 
 def edge_listing(network: RoadNetwork) -> bytes:
-    """``"edges_crs": ..., "edges": [...]`` (JSON object members) for ``network``, cached per network object."""
+    """``"edges": {...}`` (a JSON object member, ``EdgeListingPublic``) for ``network``, cached per network object."""
     with _listings_lock:
         cached = _listings.get(id(network))
         if cached is not None and cached[0] is network:
             return cached[1]
     shapes = network.edge_shapes
-    counts = [len(s) for s in shapes]
+    offsets = np.concatenate([[0], np.cumsum([len(s) for s in shapes], dtype=np.int64)])
     points = np.concatenate(shapes) if shapes else np.zeros((0, 2))
     if network.is_georeferenced:
         lon, lat = network.xy_to_lonlat(points[:, 0], points[:, 1])
-        coords = np.round(np.column_stack([lon, lat]), LONLAT_DECIMALS)
-        crs = "lonlat"
+        coords, crs = np.round(np.column_stack([lon, lat]), LONLAT_DECIMALS), "lonlat"
     else:
-        coords = np.round(points, 2)
-        crs = "xy"
-    split = np.split(coords, np.cumsum(counts)[:-1]) if counts else []
-    edges = [
-        {
-            "id": edge_id,
-            "lanes": int(lanes),
-            "speed_limit": round(float(limit), 2),
-            "length_m": round(float(length), 1),
-            "signalised": bool(signal),
-            "shape": shape.tolist(),
-        }
-        for edge_id, lanes, limit, length, signal, shape in zip(
-            network.edge_ids, network.lanes, network.speed_limit, network.length, network.signalised, split
-        )
-    ]
-    listing = json.dumps({"edges_crs": crs, "edges": edges}, separators=(",", ":"), allow_nan=False)[1:-1].encode()
+        coords, crs = np.round(points, 2), "xy"
+    block = {
+        "crs": crs,
+        "ids": list(network.edge_ids),
+        "lanes": network.lanes.astype(int).tolist(),
+        "speed_limit": np.round(network.speed_limit, 2).tolist(),
+        "length_m": np.round(network.length, 1).tolist(),
+        "signalised": network.signalised.astype(bool).tolist(),
+        "offsets": offsets.tolist(),
+        "coords": coords.ravel().tolist(),
+    }
+    listing = json.dumps({"edges": block}, separators=(",", ":"), allow_nan=False)[1:-1].encode()
     with _listings_lock:
         if len(_listings) >= 4:  # a process serves one network; tests and benches make a few
             _listings.clear()

@@ -279,16 +279,21 @@ class ActivationPublic(_Response):
 # ---- ops --------------------------------------------------------------------------------------
 
 
-class EdgePublic(_Response):
-    """One edge as the operator map draws it."""
+class EdgeListingPublic(_Response):
+    """Every edge as the operator map draws it: one array per field, in the network's edge order
+    (the order of ``GET /v1/state/events``' per-edge arrays)."""
 
-    id: str
-    lanes: int
-    speed_limit: float
-    length_m: float
-    signalised: bool
-    shape: list[list[float]]
-    """Polyline of [lon, lat] pairs (``edges_crs`` "lonlat"), or [x, y] metres ("xy")."""
+    crs: Literal["lonlat", "xy"]
+    """``coords`` are lon/lat pairs, or x/y metres in the net's frame (no geo-reference)."""
+    ids: list[str]
+    lanes: list[int]
+    speed_limit: list[float]
+    length_m: list[float]
+    signalised: list[bool]
+    offsets: list[int]
+    """E + 1 point indices: edge i's polyline is points ``offsets[i]`` to ``offsets[i + 1] - 1``."""
+    coords: list[float]
+    """Every polyline's points, flat: x0, y0, x1, y1, ..."""
 
 
 class NetworkPublic(_Response):
@@ -300,6 +305,4 @@ class NetworkPublic(_Response):
     bounds_lonlat: list[float] | None
     summary: dict[str, Any]
     junctions: list[dict[str, Any]] | None = None
-    edges_crs: Literal["lonlat", "xy"] | None = None
-    edges: list[EdgePublic] | None = None
-    """Every edge in the network's order, the order of ``GET /v1/state/events``' per-edge arrays."""
+    edges: EdgeListingPublic | None = None

@@ -55,25 +55,25 @@
   ui.project = (p) => toScreen(...toWorld(p));
   ui.unproject = (sx, sy) => fromWorld(...fromScreen(sx, sy));
 
-  // One pass over the shapes for the bounds, one to fill a Float64Array per edge; no per-point
-  // allocation (the full map has tens of thousands of points).
-  function prepareGeometry(net) {
-    const edges = net.edges;
+  // The listing is columnar (GET /v1/network?edges=true): one flat array of points for every
+  // polyline. They go into one Float64Array of world coordinates; each edge gets a view of its part.
+  function prepareGeometry(edges) {
+    const c = edges.coords, off = edges.offsets, n = edges.ids.length;
     let minX = Infinity, minY = Infinity, maxX = -Infinity, maxY = -Infinity;
-    for (const e of edges) for (const p of e.shape) {
-      const x = p[0], y = p[1];
+    for (let k = 0; k < c.length; k += 2) {
+      const x = c[k], y = c[k + 1];
       if (x < minX) minX = x; if (x > maxX) maxX = x;
       if (y < minY) minY = y; if (y > maxY) maxY = y;
     }
     lon0 = (minX + maxX) / 2; lat0 = (minY + maxY) / 2;
     if (ui.crs === "lonlat") { ky = 111320; kx = 111320 * Math.cos(lat0 * Math.PI / 180); }
-    world = new Array(edges.length);
+    const all = new Float64Array(c.length);
+    for (let k = 0; k < c.length; k += 2) { all[k] = (c[k] - lon0) * kx; all[k + 1] = (c[k + 1] - lat0) * ky; }
+    world = new Array(n);
     edgeIndex = new Map();
-    for (let i = 0; i < edges.length; i++) {
-      const shape = edges[i].shape, a = new Float64Array(shape.length * 2);
-      for (let j = 0; j < shape.length; j++) { a[2 * j] = (shape[j][0] - lon0) * kx; a[2 * j + 1] = (shape[j][1] - lat0) * ky; }
-      world[i] = a;
-      edgeIndex.set(edges[i].id, i);
+    for (let i = 0; i < n; i++) {
+      world[i] = all.subarray(2 * off[i], 2 * off[i + 1]);
+      edgeIndex.set(edges.ids[i], i);
     }
     worldBox = { x0: (minX - lon0) * kx, y0: (minY - lat0) * ky, x1: (maxX - lon0) * kx, y1: (maxY - lat0) * ky };
   }
@@ -160,11 +160,11 @@
     ctx.lineCap = "round"; ctx.lineJoin = "round";
     // One path per (colour, lane count): a few dozen strokes for the whole network.
     const groups = new Map();
-    const edges = ui.network.edges;
+    const lanes = ui.network.edges.lanes;
     let drawn = 0;
-    for (let i = 0; i < edges.length; i++) {
+    for (let i = 0; i < world.length; i++) {
       if (world[i].length < 4) continue;
-      const key = (rampIndex(badness(i)) + 1) * 16 + Math.min(edges[i].lanes, 15);
+      const key = (rampIndex(badness(i)) + 1) * 16 + Math.min(lanes[i], 15);
       let g = groups.get(key);
       if (!g) { g = []; groups.set(key, g); }
       g.push(i);
@@ -225,7 +225,7 @@
     const chosen = edgeIndices(body.route.edges);
     strokeEdges(chosen, "#ffffff", 9);
     strokeEdges(chosen, ROUTE_COLOUR, 5);
-    r.drawnEdges = chosen.map((i) => ui.network.edges[i].id);
+    r.drawnEdges = chosen.map((i) => ui.network.edges.ids[i]);
   }
 
   function drawPoints() {
@@ -525,9 +525,9 @@
     if (!response) return;
     ui.network = await response.json();
     ui.stats.networkParsedMs = performance.now();
-    ui.crs = ui.network.edges_crs || "lonlat";
-    ui.stats.edges = ui.network.edges.length;
-    prepareGeometry(ui.network);
+    ui.crs = ui.network.edges.crs;
+    ui.stats.edges = ui.network.edges.ids.length;
+    prepareGeometry(ui.network.edges);
     new ResizeObserver(resize).observe(canvas);
     resize();
     draw();

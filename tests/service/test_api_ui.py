@@ -43,18 +43,25 @@ def test_the_page_and_its_files_come_from_this_node_only(api: Api) -> None:
 
 def test_the_network_lists_every_edge_in_order_with_its_shape(api: Api) -> None:
     body = api.client.get("/v1/network", params={"edges": "true"}).json()
-    net = api.network
-    assert [e["id"] for e in body["edges"]] == list(net.edge_ids)
-    assert [e["lanes"] for e in body["edges"]] == net.lanes.tolist()
-    assert body["edges_crs"] == ("lonlat" if net.is_georeferenced else "xy")
-    points = np.array([p for e in body["edges"] for p in e["shape"]])
-    assert all(len(e["shape"]) >= 2 for e in body["edges"])
+    net, edges = api.network, body["edges"]
+    assert edges["ids"] == list(net.edge_ids) and edges["lanes"] == net.lanes.tolist()
+    assert edges["signalised"] == net.signalised.tolist() and len(edges["speed_limit"]) == len(edges["length_m"]) == net.num_edges
+    assert edges["crs"] == ("lonlat" if net.is_georeferenced else "xy")
+    offsets = np.array(edges["offsets"])
+    assert offsets[0] == 0 and len(offsets) == net.num_edges + 1 and (np.diff(offsets) >= 2).all()
+    points = np.array(edges["coords"]).reshape(-1, 2)
+    assert len(points) == offsets[-1]
+    first = net.edge_shapes[0]
     if net.is_georeferenced:
+        lon, lat = net.xy_to_lonlat(first[:, 0], first[:, 1])
+        assert np.allclose(points[: len(first)], np.column_stack([lon, lat]), atol=2e-6)
         lon0, lat0, lon1, lat1 = body["bounds_lonlat"]
         margin = 0.01  # shapes may reach a little past the outermost junctions
         assert (points[:, 0] > lon0 - margin).all() and (points[:, 0] < lon1 + margin).all()
         assert (points[:, 1] > lat0 - margin).all() and (points[:, 1] < lat1 + margin).all()
-    assert "edges" not in api.client.get("/v1/network").json() or api.client.get("/v1/network").json()["edges"] is None
+    else:
+        assert np.allclose(points[: len(first)], first, atol=0.01)
+    assert api.client.get("/v1/network").json().get("edges") is None
 
 
 def _frames(url: str, count: int, timeout: float = 10.0) -> list[dict[str, Any]]:

@@ -163,8 +163,10 @@ PAINTED_EDGES = """() => {
   const data = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
   const alpha = (x, y) => (x >= 0 && y >= 0 && x < c.width && y < c.height ? data[(y * c.width + x) * 4 + 3] : 0);
   let painted = 0;
-  for (const e of ui.network.edges) {
-    const [x0, y0] = ui.project(e.shape[0]), [x1, y1] = ui.project(e.shape[1]);
+  const { coords, offsets } = ui.network.edges;
+  for (let i = 0; i + 1 < offsets.length; i++) {
+    const k = 2 * offsets[i];
+    const [x0, y0] = ui.project([coords[k], coords[k + 1]]), [x1, y1] = ui.project([coords[k + 2], coords[k + 3]]);
     const px = Math.round((x0 + x1) / 2 * dpr), py = Math.round((y0 + y1) / 2 * dpr);
     let hit = false;
     for (let dx = -1; dx <= 1; dx++) for (let dy = -1; dy <= 1; dy++) hit = hit || alpha(px + dx, py + dy) > 0;
@@ -178,6 +180,7 @@ def test_the_page_draws_every_edge_coloured_by_the_live_state(map_page: MapPage,
     stats = map_page.ui("stats")
     assert stats["edges"] == stats["drawnEdges"] == node.network.num_edges
     assert map_page.page.evaluate(PAINTED_EDGES) == node.network.num_edges
+    assert map_page.ui("network.edges.ids") == list(node.network.edge_ids)
     assert map_page.page.get_attribute("#state-badge", "data-stale") == "false"
     assert re.fullmatch(r"age \d+\.\d s", map_page.page.inner_text("#state-age"))
     state = map_page.ui("state")
