@@ -1,7 +1,9 @@
-"""User-facing errors. Each message says what is wrong and, where it can, how to fix it.
+"""User-facing errors of ``models``, and their base. Each message says what is wrong and, where it
+can, how to fix it.
 
 The CLI prints any ``EdgerouteError`` as one line and exits non-zero; the service maps them to
-problem+json responses. Anything else is a bug and keeps its traceback.
+problem+json responses (``service.errors.EDGEROUTE_ERROR_STATUS``). Anything else is a bug and keeps
+its traceback. ``simulator_bridge.errors`` and ``service.errors`` hold the other packages' errors.
 """
 
 
@@ -56,3 +58,11 @@ class TrajectoryError(EdgerouteError, ValueError):
 class NoActiveModelError(EdgerouteError):
     """No model bundle is active that could answer the request: activate a generic bundle
     (POST /v1/models/{id}/activate) or ship one under the bundles directory."""
+
+
+class BundleError(EdgerouteError, ValueError):
+    """A bundle that cannot be used; the message names the failed check."""
+
+
+class PreferenceError(EdgerouteError, ValueError):
+    """A preference vector with an unknown attribute, value, or priority."""

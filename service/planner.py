@@ -54,7 +54,8 @@ import torch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from models.bundle import BundleError, BundleManifest, LoadedBundle
+from models.bundle import BundleManifest, LoadedBundle
+from models.errors import BundleError
 from models.errors import NoActiveModelError, RouteQueryError, UnreachableError
 from models.features import (
     NUM_CANDIDATE_FEATURES,
@@ -573,11 +574,6 @@ class Planner:
         lonlat = np.round(np.stack([lon, lat], axis=1), 7).tolist()
         return [(a, b) for a, b in lonlat], "lonlat"
 
-    def _edge_times(self, path: CandidatePath, snapshot: Snapshot) -> list[float]:
-        cost = edge_costs(self.network, snapshot)[path.edges]
-        cost[-1] -= float(junction_costs(self.network, snapshot)[path.edges[-1]])  # arriving crosses no junction
-        return [float(c) for c in cost]
-
     def _plan_answer(
         self,
         paths: list[CandidatePath],
@@ -606,7 +602,7 @@ class Planner:
             ideal_time=route.ideal_time,
             best_ideal_time=ideal_time,
             eta=route.actual_time,
-            edge_times=self._edge_times(route, snapshot),
+            edge_times=list(route.edge_times),
             reward=reward.to_dict(),
             model={"id": model.manifest.id, "version": model.manifest.version, "kind": model.kind, "similarity": similarity},
             candidates=[

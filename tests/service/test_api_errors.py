@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import re
 import time
 from collections.abc import Iterator
 from typing import Any
 
 from models.snapshot import Snapshot
 from service.deps import get_planner
+from tests.metrics_text import metric_sample
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
     OPERATOR,
@@ -27,15 +27,6 @@ from test_api_common import (  # noqa: F401  (fixtures)
     store,
     wrong_turn,
 )
-
-
-def metric_sample(text: str, name: str, **labels: str) -> float:
-    """The value of the one sample of ``name`` with these labels (besides ``worker``) in a /metrics body."""
-    wanted = "".join(f',{k}="{v}"' for k, v in labels.items())
-    pattern = re.compile(rf'^{re.escape(name)}\{{worker="\d+"{re.escape(wanted)}\}} (\S+)$', re.MULTILINE)
-    values = pattern.findall(text)
-    assert len(values) == 1, f"{len(values)} samples of {name}{labels} in:\n{text}"
-    return float(values[0])
 
 
 def test_missing_key_is_401_and_wrong_role_is_403(api: Api) -> None:
@@ -147,7 +138,25 @@ def test_openapi_documents_every_route(api: Api) -> None:
 
 
 def test_an_unknown_bundle_version_is_a_404_problem() -> None:
-    from service.errors import status_of
-    from service.stores.base import UnknownBundleError
+    from service.errors import UnknownBundleError, status_of
 
     assert status_of(UnknownBundleError("generic", 7)) == (404, "not-found")
+
+
+def test_every_error_of_the_three_error_modules_has_its_status_in_the_one_table() -> None:
+    import inspect
+
+    import models.errors
+    import service.errors
+    import simulator_bridge.errors
+    from models.errors import EdgerouteError
+
+    listed = [cls for cls, _, _ in service.errors.EDGEROUTE_ERROR_STATUS]
+    defined = [
+        cls
+        for module in (models.errors, simulator_bridge.errors, service.errors)
+        for _, cls in inspect.getmembers(module, inspect.isclass)
+        if issubclass(cls, EdgerouteError) and cls is not EdgerouteError and cls.__module__ == module.__name__
+    ]
+    assert len(defined) >= 20 and len(listed) == len(set(listed))
+    assert sorted(c.__name__ for c in defined) == sorted(c.__name__ for c in listed)
