@@ -500,7 +500,13 @@
     const sum = (name, pred = () => true) => series.filter((s) => s.name === name && pred(s)).reduce((a, s) => a + s.value, 0);
     const count = sum("edgeroute_route_latency_seconds_count");
     const total = sum("edgeroute_route_latency_seconds_sum");
-    const buckets = series.filter((s) => s.name === "edgeroute_route_latency_seconds_bucket").map((s) => [Number(s.labels.le === "+Inf" ? Infinity : s.labels.le), s.value]).sort((a, b) => a[0] - b[0]);
+    // Each worker has its own series: sum them per bucket bound.
+    const perBound = new Map();
+    for (const b of series.filter((x) => x.name === "edgeroute_route_latency_seconds_bucket")) {
+      const le = b.labels.le === "+Inf" ? Infinity : Number(b.labels.le);
+      perBound.set(le, (perBound.get(le) || 0) + b.value);
+    }
+    const buckets = [...perBound].sort((a, b) => a[0] - b[0]);
     const by = (name, label) => series.filter((s) => s.name === name).map((s) => `${s.labels[label]} ${s.value}`).join(", ") || "none";
     const statuses = {};
     for (const s of series.filter((x) => x.name === "edgeroute_http_requests_total")) { const c = `${s.labels.status[0]}xx`; statuses[c] = (statuses[c] || 0) + s.value; }

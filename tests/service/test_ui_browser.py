@@ -204,8 +204,11 @@ def test_two_clicks_show_the_route_that_post_v1_routes_gives_for_those_points(ma
     for n, candidate in enumerate(expected["candidates"]):
         cells = rows.nth(n).locator("td").all_inner_texts()
         assert cells[1] == f"{candidate['q_value']:.3f}" and cells[2] == f"{candidate['eta']:.1f}" and cells[3] == f"{candidate['ideal_time']:.1f}"
+    model = f"{expected['model']['id']}@{expected['model']['version']}"
     summary = map_page.page.inner_text("#route-summary")
-    assert f"{expected['model']['id']}@{expected['model']['version']}" in summary and "similarity" in summary
+    assert model in summary and "similarity" in summary
+    # The metrics panel is read again after a route: its model selections now name the model.
+    map_page.page.wait_for_function("m => document.getElementById('metrics').textContent.includes(m)", arg=model, timeout=5_000)
 
 
 def test_the_stale_badge_turns_on_when_the_bridge_stops_and_off_when_it_is_back(map_page: MapPage, node: Node) -> None:
