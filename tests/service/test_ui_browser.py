@@ -53,6 +53,7 @@ class Feed:
     def __init__(self, live: Any, net: RoadNetwork, period_s: float = 0.2) -> None:
         self.live, self.net, self.period_s = live, net, period_s
         self.seq = 0
+        self.last_at = time.monotonic()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -66,6 +67,7 @@ class Feed:
         while not self._stop.is_set():
             self.seq += 1
             self.live.publish(congested(self.net, self.seq))
+            self.last_at = time.monotonic()
             self._stop.wait(self.period_s)
 
     def stop(self) -> None:
@@ -214,9 +216,8 @@ def test_two_clicks_show_the_route_that_post_v1_routes_gives_for_those_points(ma
 def test_the_stale_badge_turns_on_when_the_bridge_stops_and_off_when_it_is_back(map_page: MapPage, node: Node) -> None:
     badge = "() => document.getElementById('state-badge').dataset.stale"
     node.feed.stop()
-    stopped = time.monotonic()
     map_page.page.wait_for_function(f"() => ({badge})() === 'true'", timeout=(STALE_AFTER_S + 5) * 1000)
-    assert time.monotonic() - stopped >= STALE_AFTER_S * 0.9  # stale because it aged, not at once
+    assert time.monotonic() - node.feed.last_at >= STALE_AFTER_S - 0.05  # stale because the last snapshot aged
     assert map_page.page.inner_text("#state-badge").lower() == "stale"
     assert "old" in map_page.page.inner_text("#state-reason")
     node.feed.start()
