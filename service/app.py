@@ -34,10 +34,11 @@ from service.deps import KeyRing, Resources
 from service.errors import BodyTooLargeError, BundleConflictError, install_error_handlers, problem_response
 from service.jobs import JobRunner
 from service.live_state import BusFollower, LiveState
+from service.mapview import edge_listing
 from service.metrics import Metrics
 from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
-from service.routers import drivers, models as models_router, ops, routes, vehicles
+from service.routers import drivers, models as models_router, ops, routes, ui, vehicles
 from service.settings import Settings, load_settings
 from service.vehicles import VehicleRuntime
 from service.stores.base import BundleRecord
@@ -267,6 +268,8 @@ async def open_resources(settings: Settings) -> Resources:
             Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice
         )
         live = LiveState(network, stale_after_s=settings.stale_after_s)
+        # The operator map's edge listing, built now so that no page load waits for it.
+        await asyncio.to_thread(edge_listing, network)
         watcher = RegistryWatcher(stores.registry, network, planner, live.snapshot, poll_s=settings.registry_poll_s)
         metrics = Metrics(live.age, lambda: live.stale)
         holder: dict[str, Resources] = {}
@@ -405,6 +408,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Added first, so it runs inside the body limit, whose status counts then include its 503s.
     app.add_middleware(AdmissionMiddleware, limit=settings.max_in_flight)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, max_upload_bytes=settings.max_upload_bytes)
-    for module in (routes, drivers, vehicles, models_router, ops):
+    for module in (routes, drivers, vehicles, models_router, ops, ui):
         app.include_router(module.router)
+    app.mount("/ui/static", ui.static_files(), name="ui-static")
     return app

@@ -63,6 +63,19 @@ class SnappedPublic(_Response):
     lat: float | None
 
 
+Attribute = Literal["road_type", "lanes", "complexity", "traffic"]
+
+
+class PreferencesCreate(_Request):
+    """An explicit preference vector p and the attributes the driver prioritises."""
+
+    road_type: Literal["straight", "curved"]
+    lanes: Literal["one", "two", "three"]
+    complexity: Literal["simple", "complex"]
+    traffic: Literal["low", "high"]
+    priorities: list[Attribute] = Field(default_factory=list, max_length=4)
+
+
 # ---- routes ------------------------------------------------------------------------------------
 
 
@@ -77,6 +90,9 @@ class RouteCreate(_Request):
     """Registers the route as this vehicle's trip, for telemetry and re-plans."""
     k: StrictInt | None = Field(default=None, ge=1, le=8)
     """Candidate paths to score (the node's default when absent); a JSON integer, not true or "3"."""
+    preferences: PreferencesCreate | None = None
+    """An operator's what-if: plan as for a driver with this explicit vector (operator keys only,
+    and with neither ``driver_id`` nor ``vehicle_id``); nothing is stored."""
 
 
 class RouteGeometry(_Response):
@@ -142,18 +158,6 @@ class RoutePublic(_Response):
 
 
 # ---- drivers ------------------------------------------------------------------------------------
-
-Attribute = Literal["road_type", "lanes", "complexity", "traffic"]
-
-
-class PreferencesCreate(_Request):
-    """An explicit preference vector p and the attributes the driver prioritises."""
-
-    road_type: Literal["straight", "curved"]
-    lanes: Literal["one", "two", "three"]
-    complexity: Literal["simple", "complex"]
-    traffic: Literal["low", "high"]
-    priorities: list[Attribute] = Field(default_factory=list, max_length=4)
 
 
 class PreferencesPublic(_Response):
@@ -276,6 +280,23 @@ class ActivationPublic(_Response):
 # ---- ops --------------------------------------------------------------------------------------
 
 
+class EdgeListingPublic(_Response):
+    """Every edge as the operator map draws it: one array per field, in the network's edge order
+    (the order of ``GET /v1/state/events``' per-edge arrays)."""
+
+    crs: Literal["lonlat", "xy"]
+    """``coords`` are lon/lat pairs, or x/y metres in the net's frame (no geo-reference)."""
+    ids: list[str]
+    lanes: list[int]
+    speed_limit: list[float]
+    length_m: list[float]
+    signalised: list[bool]
+    offsets: list[int]
+    """E + 1 point indices: edge i's polyline is points ``offsets[i]`` to ``offsets[i + 1] - 1``."""
+    coords: list[float]
+    """Every polyline's points, flat: x0, y0, x1, y1, ..."""
+
+
 class NetworkPublic(_Response):
     fingerprint: str
     mode: Literal["embedded", "edge"]
@@ -285,3 +306,4 @@ class NetworkPublic(_Response):
     bounds_lonlat: list[float] | None
     summary: dict[str, Any]
     junctions: list[dict[str, Any]] | None = None
+    edges: EdgeListingPublic | None = None

@@ -1,4 +1,5 @@
-"""Operations: the network description, liveness, readiness and Prometheus metrics (no key needed)."""
+"""Operations: the network description, the live state's stream, liveness, readiness and Prometheus
+metrics (no key needed: none of it names a vehicle or a driver)."""
 
 from __future__ import annotations
 
@@ -6,10 +7,11 @@ import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 
 from service.deps import MetricsDep, Resources, ResourcesDep
 from service.errors import problem_response
+from service.mapview import state_events, with_edges
 from service.metrics import CONTENT_TYPE
 from service.schemas import NetworkPublic
 
@@ -22,7 +24,8 @@ async def network_info(
     # only the bundle holds.
     resources: ResourcesDep,
     junctions: Annotated[bool, Query(description="also list every junction id with its position")] = False,
-) -> dict[str, Any]:
+    edges: Annotated[bool, Query(description="also list every edge with its lanes, speed limit and shape")] = False,
+) -> dict[str, Any] | Response:
     network = resources.network
     x0, y0, x1, y1 = network.bounds()
     lonlat = None
@@ -47,7 +50,30 @@ async def network_info(
             for entry, a, b in zip(listing, lon.tolist(), lat.tolist()):
                 entry["lon"], entry["lat"] = round(a, 7), round(b, 7)
         body["junctions"] = listing
+    if edges:
+        # Prebuilt JSON (service.mapview): the listing is the same on every call.
+        return Response(with_edges(body, network), media_type="application/json")
     return body
+
+
+@router.get(
+    "/v1/state/events",
+    summary="Server-Sent Events: the live state the node plans on, a frame a second",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def state_stream(
+    # The whole bundle: a frame reports the live state and, when it is stale, the bridge's status.
+    resources: ResourcesDep,
+) -> StreamingResponse:
+    """Each ``event: state`` carries the state's age and stale flag and, when the snapshot is new,
+    per-edge occupancy, speed over the limit and signal phase in ``/v1/network?edges=true`` order."""
+
+    def bridge_status() -> str | None:
+        return resources.bridge.status if resources.bridge is not None else None
+
+    stream = state_events(resources.live, resources.settings.state_event_interval_s, bridge_status)
+    return StreamingResponse(stream, media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
 @router.get("/healthz", summary="Liveness: the process answers")
