@@ -381,7 +381,7 @@
       ["model", `${m.id}@${m.version} (${m.kind})`],
       ["similarity", m.similarity === null ? "– (generic)" : fmt(m.similarity, 3)],
       ["ETA", `${fmt(r.eta_s)} s`],
-      ["free-flow", `${fmt(r.ideal_time_s)} s (best ${fmt(r.best_ideal_time_s)} s)`],
+      ["free-flow", `${fmt(r.route_ideal_time_s)} s (best ${fmt(r.request_ideal_time_s)} s)`],
       ["length", `${fmt(r.length_m, 0)} m, ${r.edges.length} edges`],
       ["from → to", `${body.source.junction} → ${body.destination.junction}`],
       ["planned on", `seq ${snap.seq}, age ${fmt(snap.age_s)} s${snap.stale ? " (stale)" : ""}`],
@@ -397,7 +397,7 @@
       const tr = document.createElement("tr");
       if (c.chosen) tr.className = "chosen";
       const colour = c.chosen ? ROUTE_COLOUR : CANDIDATE_COLOURS[n % CANDIDATE_COLOURS.length];
-      const cells = [`${n + 1}${c.chosen ? " ✓" : ""}`, fmt(c.q_value, 3), fmt(c.eta), fmt(c.ideal_time), fmt(c.length_m, 0), String(c.edges.length)];
+      const cells = [`${n + 1}${c.chosen ? " ✓" : ""}`, fmt(c.q_value, 3), fmt(c.eta_s), fmt(c.route_ideal_time_s), fmt(c.length_m, 0), String(c.edges.length)];
       cells.forEach((text, j) => {
         const td = document.createElement("td");
         if (j === 0) { const sw = document.createElement("span"); sw.className = "swatch"; sw.style.background = colour; td.append(sw); }

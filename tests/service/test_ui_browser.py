@@ -205,7 +205,7 @@ def test_two_clicks_show_the_route_that_post_v1_routes_gives_for_those_points(ma
     assert rows.count() == len(expected["candidates"])
     for n, candidate in enumerate(expected["candidates"]):
         cells = rows.nth(n).locator("td").all_inner_texts()
-        assert cells[1] == f"{candidate['q_value']:.3f}" and cells[2] == f"{candidate['eta']:.1f}" and cells[3] == f"{candidate['ideal_time']:.1f}"
+        assert cells[1] == f"{candidate['q_value']:.3f}" and cells[2] == f"{candidate['eta_s']:.1f}" and cells[3] == f"{candidate['route_ideal_time_s']:.1f}"
     model = f"{expected['model']['id']}@{expected['model']['version']}"
     summary = map_page.page.inner_text("#route-summary")
     assert model in summary and "similarity" in summary
