@@ -327,7 +327,7 @@ def run_episode(
     try:
         with simulation, ServiceProcess(env) as service:
             fleet = Fleet(simulation, service.url, VEHICLE_KEY, bus=bus, telemetry_period_s=config.telemetry_period_s,
-                          apply_replans=policy in REPLANNING_POLICIES)  # fmt: skip
+                          apply_replans=policy in REPLANNING_POLICIES, sync_state=True)  # fmt: skip
             with fleet:
                 service.start(ready_timeout_s=120.0, on_wait=lambda: _warm(fleet, tracker, demand.window[0]))
                 while simulation.sim_time < end_s:

@@ -144,16 +144,21 @@ class Fleet:
         timeout_s: float = 10.0,
         telemetry_period_s: float = 0.0,
         apply_replans: bool = True,
+        sync_state: bool = False,
     ) -> None:
         """``telemetry_period_s``: a vehicle reports when it enters an edge and then at most this
         often (0: every step). ``apply_replans``: False records pushed plans without driving them
-        (a navigation app that plans once, at departure)."""
+        (a navigation app that plans once, at departure). ``sync_state`` (with a bus): before asking
+        for a route, wait until the node has read the last snapshot published (its seq in
+        ``/readyz``), so that a route is planned on the same state however loaded the machine is."""
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if not telemetry_period_s >= 0:
             raise ValueError(f"telemetry_period_s must be >= 0, got {telemetry_period_s}")
         self.telemetry_period_s = float(telemetry_period_s)
         self.apply_replans = bool(apply_replans)
+        self.sync_state = bool(sync_state)
+        self.last_seq: int | None = None
         self.simulation = simulation
         self.base_url = base_url.rstrip("/")
         self.ws_url = "ws" + self.base_url.removeprefix("http")
@@ -200,6 +205,8 @@ class Fleet:
         if driver_id is not None:
             body["driver_id"] = driver_id
         headers = self.headers if api_key is None else {"X-API-Key": api_key}
+        if self.sync_state:
+            self.wait_for_node()
         try:
             response = self.http.post("/v1/routes", json=body, headers=headers)
         except httpx.TransportError as exc:
@@ -230,6 +237,22 @@ class Fleet:
         self.vehicles[vehicle_id] = vehicle
         return vehicle
 
+    def wait_for_node(self, poll_s: float = 0.002) -> None:
+        """Block until the node's live state has reached the last snapshot this fleet published."""
+        if self.last_seq is None:
+            return
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                seen = int(self.http.get("/readyz").json()["state"]["seq"])
+            except (httpx.HTTPError, ValueError, KeyError, TypeError) as exc:
+                raise FleetError(f"/readyz did not say which snapshot the node has read ({type(exc).__name__}: {exc})") from exc
+            if seen >= self.last_seq:
+                return
+            if time.monotonic() > deadline:
+                raise FleetError(f"the node is still on snapshot {seen} after {self.timeout_s:g} s; the fleet published {self.last_seq}")
+            time.sleep(poll_s)
+
     @property
     def all_arrived(self) -> bool:
         return all(v.arrived for v in self.vehicles.values())
@@ -241,8 +264,10 @@ class Fleet:
         self.simulation.step(seconds)
         if self.bus is not None:
             try:
-                self.bus.publish(self.simulation.read_snapshot())
+                snapshot = self.simulation.read_snapshot()
+                self.bus.publish(snapshot)
                 self.published += 1
+                self.last_seq = snapshot.seq
             except EdgerouteError as exc:
                 self.publish_failures += 1
                 self.last_publish_error = str(exc)

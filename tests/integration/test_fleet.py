@@ -132,13 +132,17 @@ def drive_the_fleet(default_scenario_dir: Path, network: RoadNetwork, bus: Redis
     # ETA re-plans are pushed whenever a snapshot makes a route look slow; they are tested in
     # tests/service. Off here, the only re-plan is the one this test causes.
     env = serving_env(default_scenario_dir, bundles_for(network, tmp_path), redis_url, namespace, EDGEROUTE_REPLAN_ETA_MARGIN="10")
-    with Simulation(scenario, "afternoon") as simulation, ServiceProcess(env) as service, Fleet(simulation, service.url, VEHICLE_KEY, bus=bus) as fleet:
+    with Simulation(scenario, "afternoon") as simulation, ServiceProcess(env) as service, Fleet(simulation, service.url, VEHICLE_KEY, bus=bus, sync_state=True) as fleet:
         service.start(ready_timeout_s=30.0, on_wait=lambda: bridge_tick(fleet))
+        for _ in range(3):
+            fleet.step()  # snapshots the node may not have read yet when the first route is asked for
         for n, (source, destination) in enumerate(far_apart_pairs(network, 3)):
             fleet.add(f"car-{n}", source, destination, driver_id=f"driver-{n}", api_key=DRIVER_KEYS[f"driver-{n}"])
         for vehicle in fleet.vehicles.values():
             snapshot = vehicle.initial["snapshot"]
             assert snapshot["stale"] is False and snapshot["seq"] > 0  # planned on the bridge's live state
+            # sync_state: planned on the last snapshot the fleet published, however busy the machine.
+            assert snapshot["seq"] == fleet.last_seq
             assert vehicle.initial["route"]["edges"][0] in network.edge_index
         wrong: dict[str, Any] = {}
 
