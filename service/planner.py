@@ -231,10 +231,10 @@ class RoutePlan:
     """The route's free-flow seconds: at the speed limits, with the junctions' free-flow crossing."""
     request_ideal_time_s: float
     """Ti of the request: the least free-flow seconds from the start to the destination over any
-    allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares ``eta_s`` with
-    it, as in training."""
+    allowed route (``CandidateGenerator.ideal_time``); the reward's time term compares the route's
+    Ta (``CandidatePath.actual_time``) with it, as in training."""
     eta_s: float
-    """Ta: the route walked in time on the snapshot (``models.paths.timed_route``)."""
+    """The ETA: the route walked in time on the snapshot (``models.paths.timed_route``)."""
     edge_times: list[float]
     """Seconds each route edge costs in the snapshot planned on (its share of ``eta_s``; the last
     edge crosses no junction). ``service.replan.eta_degraded`` compares the remaining edges' share

@@ -15,7 +15,8 @@ not off the route, and an unknown position (None) is no evidence of a deviation.
 
 **ETA** (``eta_degraded``): the remaining route is the trip's edges from the vehicle's current
 edge on (``remaining_edges``). Its ETA is those edges walked in time on the live state (``models.paths.timed_route``,
-as a candidate's ``actual_time``), and its ideal time the free-flow time of
+as a candidate's ``eta_s``; the walk starts at the snapshot's time from the start of the current
+edge, so it ignores how far along it the vehicle is and how old the snapshot is), and its ideal time the free-flow time of
 the same edges and junctions (``models.paths.free_flow_route_time``). It is degraded
 when
 

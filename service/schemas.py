@@ -106,9 +106,9 @@ class RouteGeometry(_Response):
     """This route's free-flow seconds (length / speed limit, and the junctions' free-flow crossing)."""
     request_ideal_time_s: float
     """Ti of the request: the least free-flow seconds to the destination over any route; the
-    reward's time term compares ``eta_s`` with it."""
+    reward's time term compares the route's cost Ta (the searches' cycle-averaged cost) with it."""
     eta_s: float
-    """Ta: seconds to the destination, the route walked in time on the live state (docs/eta.md)."""
+    """Seconds to the destination: the route walked in time on the live state (docs/eta.md)."""
 
 
 class ModelChoicePublic(_Response):

@@ -237,21 +237,27 @@ class Fleet:
         self.vehicles[vehicle_id] = vehicle
         return vehicle
 
-    def wait_for_node(self, poll_s: float = 0.002) -> None:
-        """Block until the node's live state has reached the last snapshot this fleet published."""
+    def wait_for_node(self, first_poll_s: float = 0.002, max_poll_s: float = 0.05) -> None:
+        """Block until the node's live state has reached the last snapshot this fleet published.
+
+        Polls ``/readyz`` (its body carries the state's seq, also when it answers 503) with a
+        growing interval, so the wait leaves the cores to the node. It holds for a node of one
+        worker, as the closed loop runs: with several, the poll and the route may reach different ones.
+        """
         if self.last_seq is None:
             return
         deadline = time.monotonic() + self.timeout_s
-        while True:
+        poll_s, seen = first_poll_s, None
+        while time.monotonic() < deadline:
             try:
                 seen = int(self.http.get("/readyz").json()["state"]["seq"])
-            except (httpx.HTTPError, ValueError, KeyError, TypeError) as exc:
-                raise FleetError(f"/readyz did not say which snapshot the node has read ({type(exc).__name__}: {exc})") from exc
-            if seen >= self.last_seq:
+            except (httpx.TransportError, ValueError, KeyError, TypeError):
+                seen = None  # the node is busy or restarting: try again until the deadline
+            if seen is not None and seen >= self.last_seq:
                 return
-            if time.monotonic() > deadline:
-                raise FleetError(f"the node is still on snapshot {seen} after {self.timeout_s:g} s; the fleet published {self.last_seq}")
             time.sleep(poll_s)
+            poll_s = min(poll_s * 2, max_poll_s)
+        raise FleetError(f"the node is on snapshot {seen} after {self.timeout_s:g} s, but the fleet published {self.last_seq}; is it reading the bus?")
 
     @property
     def all_arrived(self) -> bool:

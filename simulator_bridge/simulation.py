@@ -281,8 +281,15 @@ class _SignalReader:
                 int(phase.next[0]) if len(phase.next) and 0 <= phase.next[0] < len(phases) else (j + 1) % len(phases)
                 for j, phase in enumerate(phases)
             ]
-            wait, next_green, green_run, cycle = green_schedule([ph.state for ph in phases], [float(ph.duration) for ph in phases], successors)
-            rows = np.stack([wait, next_green, green_run, np.broadcast_to(cycle[:, None], wait.shape)], axis=-1).reshape(-1, 4)
+            states = [ph.state for ph in phases]
+            wait, next_green, green_run, cycle = green_schedule(states, [float(ph.duration) for ph in phases], successors)
+            cycles = np.broadcast_to(cycle[:, None], wait.shape).copy()
+            # One repeating window describes a link only under a fixed-time program and with one green
+            # run per cycle; otherwise publish no schedule (cycle 0: the planner charges time_to_green).
+            green = np.stack([signal_codes(state) == SIGNAL_GREEN for state in states])
+            runs = (green & ~np.roll(green, 1, axis=0)).sum(axis=0)
+            cycles[:, (runs > 1) | (logic.type != 0)] = 0.0
+            rows = np.stack([wait, next_green, green_run, cycles], axis=-1).reshape(-1, 4)
             self.row_start[(p, logic.programID)] = (self.table_size, len(phases))
             self.table_parts.append(rows)
             self.table_size += len(rows)
@@ -330,7 +337,10 @@ class _SignalReader:
         # Green now: the window ends after this phase and the green phases right after it.
         out["time_to_red"][self.edges] = np.where(green, left + np.where(wait == 0.0, next_green, 0.0), to_green + next_green)
         out["time_to_green"][self.edges] = np.where(green, 0.0, to_green)
-        out["green_time"][self.edges] = np.where(green, np.maximum(green_run, left), next_green)
+        time_to_red = out["time_to_red"][self.edges]
+        # A green phase that overran its nominal length (an actuated light, setPhaseDuration) must
+        # not push the window's start into the future.
+        out["green_time"][self.edges] = np.where(green, np.maximum(green_run, time_to_red), next_green)
         out["cycle_time"][self.edges] = cycle
         out["signal_state"][self.edges] = codes
         return out

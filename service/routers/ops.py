@@ -10,12 +10,17 @@ from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse, PlainTextResponse, Response, StreamingResponse
 
 from service.deps import MetricsDep, Resources, ResourcesDep
-from service.errors import problem_response
+from service.errors import ProblemError, problem_response
 from service.mapview import state_events, with_edges
 from service.metrics import CONTENT_TYPE
 from service.schemas import NetworkPublic
 
 router = APIRouter(tags=["ops"])
+
+MAX_STATE_STREAMS = 16
+"""Open ``/v1/state/events`` streams per worker: the stream needs no key and the admission limit
+does not count it (it never ends), so the cap keeps strangers from tying up a worker with it."""
+_state_streams = 0
 
 
 @router.get("/v1/network", response_model=NetworkPublic, summary="Describe the road network this node serves")
@@ -72,7 +77,23 @@ async def state_stream(
     def bridge_status() -> str | None:
         return resources.bridge.status if resources.bridge is not None else None
 
-    stream = state_events(resources.live, resources.settings.state_event_interval_s, bridge_status)
+    global _state_streams
+    if _state_streams >= MAX_STATE_STREAMS:
+        raise ProblemError(
+            503, f"this worker already serves {MAX_STATE_STREAMS} live-state streams; close one or retry later",
+            slug="overloaded", headers={"Retry-After": "5"},
+        )  # fmt: skip
+
+    async def counted() -> Any:
+        global _state_streams
+        _state_streams += 1  # here, not in the handler: a stream that never starts never ends either
+        try:
+            async for frame in state_events(resources.live, resources.settings.state_event_interval_s, bridge_status):
+                yield frame
+        finally:
+            _state_streams -= 1
+
+    stream = counted()
     return StreamingResponse(stream, media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 

@@ -98,6 +98,15 @@ def test_the_state_stream_sends_edges_when_new_and_turns_stale_when_the_feed_sto
         assert stale["stale"] and "old" in stale["reason"]
 
 
+def test_state_streams_beyond_the_workers_cap_are_refused(api: Api, monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.routers import ops
+
+    monkeypatch.setattr(ops, "MAX_STATE_STREAMS", 0)
+    refused = api.client.get("/v1/state/events")
+    assert_problem(refused, 503)
+    assert refused.headers["Retry-After"] == "5" and "live-state streams" in refused.json()["detail"]
+
+
 def test_an_operator_plans_with_a_what_if_vector_and_no_one_else_does(api_factory: Any, bundles: Any) -> None:
     api: Api = api_factory()
     assert api.client.post("/v1/models?activate=true", content=bundles.preference_a, headers=OPERATOR).status_code == 201
