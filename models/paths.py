@@ -166,17 +166,19 @@ def wait_for_green(snapshot: Snapshot, edge: int, after_s: float) -> float:
     return 0.0 if into < green else cycle - into
 
 
-def timed_route(network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray, run: np.ndarray | None = None) -> tuple[float, list[float]]:
+def timed_route(
+    network: RoadNetwork, snapshot: Snapshot, edges: np.ndarray, run: np.ndarray | None = None, queue: np.ndarray | None = None
+) -> tuple[float, list[float]]:
     """(ETA, each edge's share) of a route, walking it in time from the snapshot.
 
     Each edge takes its run to the stop line (``run``, default ``run_times``); there the vehicle
     waits for the green it reaches (``wait_for_green``, at the time it gets there) and for the queue
-    ahead to discharge (``queue_discharge``), then crosses the junction. The last edge's junction
-    is not crossed.
+    ahead to discharge (``queue``, default ``queue_discharge``), then crosses the junction. The last
+    edge's junction is not crossed. Pass ``run`` and ``queue`` to walk several routes of one snapshot.
     """
     run = run_times(network, snapshot) if run is None else run
+    queue = queue_discharge(network, snapshot) if queue is None else queue
     crossing = network.junction_crossing_s
-    queue = queue_discharge(network, snapshot)
     clock = 0.0
     shares: list[float] = []
     last = len(edges) - 1
@@ -454,7 +456,8 @@ class CandidateGenerator:
             self._offer_via_paths(chosen, query.weight, p0, dist_s, pred_s, pred_s_list, dist_t, pred_t, cost_limit)
         if not chosen.full and self.settings.max_penalty_rounds > 0:
             self._offer_penalty_paths(chosen, query, cost_limit)
-        paths = [self._evaluate(edges, junctions, travel, snapshot) for edges, junctions in chosen.paths]
+        arrays = self._per_snapshot(snapshot)
+        paths = [self._evaluate(edges, junctions, travel, snapshot, arrays) for edges, junctions in chosen.paths]
         paths.sort(key=lambda p: p.actual_time)
         return paths
 
@@ -717,12 +720,24 @@ class CandidateGenerator:
                     return
             factor[edges] *= growth
 
-    def _evaluate(self, edges: np.ndarray, junctions: np.ndarray, travel: np.ndarray, snapshot: Snapshot) -> CandidatePath:
+    def _per_snapshot(self, snapshot: Snapshot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(signal wait, run, queue) arrays that every path evaluated on ``snapshot`` reads."""
         net = self.network
-        wait = signal_wait(net, snapshot)
+        return signal_wait(net, snapshot), run_times(net, snapshot), queue_discharge(net, snapshot)
+
+    def _evaluate(
+        self,
+        edges: np.ndarray,
+        junctions: np.ndarray,
+        travel: np.ndarray,
+        snapshot: Snapshot,
+        arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> CandidatePath:
+        net = self.network
+        wait, run, queue = self._per_snapshot(snapshot) if arrays is None else arrays
         wait_s = float(wait[edges[:-1]].sum())  # the last edge's junction is not crossed
         crossing_s = float(net.junction_crossing_s[edges[:-1]].sum())
-        eta_s, shares = timed_route(net, snapshot, edges)
+        eta_s, shares = timed_route(net, snapshot, edges, run, queue)
         edges = edges.astype(np.int32, copy=True)
         junctions = junctions.astype(np.int32, copy=True)
         edges.setflags(write=False)
