@@ -22,6 +22,10 @@ the queue will discharge within a signal cycle. ``QUEUE_DISCHARGE_SPEED_MPS`` (1
 stop-and-go crawl) bounds it; the red light itself is charged separately by wait(e). A path's
 ``actual_time`` (Ta, the reward's time term, what the bundles were trained on) is this cost.
 
+**Load charge** (``CandidateSettings.load_charge_s``, off by default): a planner that routes much
+of the traffic may add :func:`load_charge` to cost(e), seconds per lane for each running vehicle
+still to drive e, so that it spreads its vehicles instead of sending each after the last.
+
 **ETA** (:func:`timed_route`): what a driver is told, ``eta_s``, walks the path in time instead:
 each edge's run to its stop line (on a signalised edge at most free flow ×
 ``SIGNALISED_RUN_FACTOR``: the averaged travel time there includes standing at red), then the wait
@@ -233,6 +237,19 @@ def edge_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     return edge_travel_times(network, snapshot) + junction_costs(network, snapshot)
 
 
+def load_charge(network: RoadNetwork, snapshot: Snapshot, load_charge_s: float) -> np.ndarray:
+    """Seconds charged on each edge for the running vehicles whose remaining route includes it
+    (``future_usage``): ``load_charge_s`` per vehicle per lane.
+
+    The live travel time shows the vehicles on an edge now, not those on their way to it; when
+    the service routes a large share of the traffic, most of those are its own earlier answers,
+    and planning on the live state alone sends the next vehicle after them (docs/closed-loop.md).
+    """
+    if load_charge_s == 0.0:
+        return np.zeros(network.num_edges)
+    return load_charge_s * snapshot.future_usage.astype(np.float64) / np.maximum(network.lanes, 1)
+
+
 def free_flow_route_time(network: RoadNetwork, edges: np.ndarray) -> float:
     """A route's ideal time Ti: free-flow seconds on its edges and through the junctions between them."""
     edges = np.asarray(edges)
@@ -322,6 +339,10 @@ class CandidateSettings:
     max_penalty_rounds: int = 6
     """Dijkstra runs the penalty pass may spend when via-edges gave fewer than K paths."""
 
+    load_charge_s: float = 0.0
+    """Seconds added to an edge's cost per lane for each running vehicle still to drive it
+    (:func:`load_charge`); 0, the default, plans on the live state alone."""
+
     def __post_init__(self) -> None:
         if not 0.0 < self.max_overlap <= 1.0:
             raise ValueError(f"max_overlap must be in (0, 1], got {self.max_overlap}")
@@ -331,6 +352,8 @@ class CandidateSettings:
             raise ValueError("max_via_nodes and max_penalty_rounds must be >= 0")
         if not self.penalty_factor > 0.0:
             raise ValueError(f"penalty_factor must be > 0, got {self.penalty_factor}")
+        if not (math.isfinite(self.load_charge_s) and self.load_charge_s >= 0.0):
+            raise ValueError(f"load_charge_s must be a finite number of seconds >= 0, got {self.load_charge_s}")
 
 
 # ---- the generator ------------------------------------------------------------------------------
@@ -364,6 +387,7 @@ class CandidateGenerator:
         max_via_nodes: int = CandidateSettings.max_via_nodes,
         penalty_factor: float = CandidateSettings.penalty_factor,
         max_penalty_rounds: int = CandidateSettings.max_penalty_rounds,
+        load_charge_s: float = CandidateSettings.load_charge_s,
     ) -> None:
         self.network = network
         self.settings = CandidateSettings(
@@ -372,6 +396,7 @@ class CandidateGenerator:
             max_via_nodes=max_via_nodes,
             penalty_factor=penalty_factor,
             max_penalty_rounds=max_penalty_rounds,
+            load_charge_s=load_charge_s,
         )
         n, e = network.num_junctions, network.num_edges
         self._junctions, self._edges = n, e
@@ -430,9 +455,7 @@ class CandidateGenerator:
         """The search behind both public queries, from the seed edges on either side; None: unreachable."""
         if isinstance(k, bool) or not isinstance(k, Integral) or k < 1:
             raise RouteQueryError(f"k must be a positive whole number of candidate paths, got {k!r}")
-        check_snapshot(self.network, snapshot)
-        travel = edge_travel_times(self.network, snapshot)
-        cost = edge_costs(self.network, snapshot)
+        travel, cost = self._times(snapshot)
         query = self._query(departing, arriving, cost, travel)
 
         dist_s, pred_s = self._search_forward(query.forward, query.departing)
@@ -501,9 +524,7 @@ class CandidateGenerator:
         if isinstance(start_edge, bool) or not isinstance(start_edge, Integral) or not 0 <= start_edge < self._edges:
             raise RouteQueryError(f"start_edge must be an edge index in 0..{self._edges - 1}, got {start_edge!r}")
         start_edge, destination = int(start_edge), self._check_junction("destination", destination)
-        check_snapshot(self.network, snapshot)
-        travel = edge_travel_times(self.network, snapshot)
-        cost = edge_costs(self.network, snapshot)
+        travel, cost = self._times(snapshot)
         net = self.network
         if int(net.edge_to[start_edge]) == destination:
             return self.path_from_edges([start_edge], snapshot)
@@ -523,8 +544,7 @@ class CandidateGenerator:
         """The shortest path by length that makes only allowed turns (the evaluation baseline),
         with its times in this snapshot."""
         source, destination = self._check_pair(source, destination)
-        check_snapshot(self.network, snapshot)
-        travel = edge_travel_times(self.network, snapshot)
+        travel, _ = self._times(snapshot)
         departing, arriving = self._departing(source), self._arriving(destination)
         dist, pred = self._search_forward(self._length_forward, departing)
         arrival = dist[arriving] + self._length[arriving]
@@ -565,8 +585,7 @@ class CandidateGenerator:
                 f"{network.edge_ids[array[i]]!r} (position {i}) to edge {network.edge_ids[array[i + 1]]!r}; "
                 f"from there a vehicle may only continue on {allowed if allowed else 'no edge (a dead end)'}"
             )
-        check_snapshot(network, snapshot)
-        travel = edge_travel_times(self.network, snapshot)
+        travel, _ = self._times(snapshot)
         junctions = np.append(network.edge_from[array], network.edge_to[array[-1]])
         return self._evaluate(array, junctions, travel, snapshot)
 
@@ -719,6 +738,17 @@ class CandidateGenerator:
                 if chosen.full:
                     return
             factor[edges] *= growth
+
+    def _times(self, snapshot: Snapshot) -> tuple[np.ndarray, np.ndarray]:
+        """(travel, cost) per edge that the searches and Ta use: the cost model's, plus the
+        load charge when ``CandidateSettings.load_charge_s`` is set. Checks the snapshot."""
+        check_snapshot(self.network, snapshot)
+        travel = edge_travel_times(self.network, snapshot)
+        cost = travel + junction_costs(self.network, snapshot)
+        if self.settings.load_charge_s:
+            load = load_charge(self.network, snapshot, self.settings.load_charge_s)
+            travel, cost = travel + load, cost + load
+        return travel, cost
 
     def _per_snapshot(self, snapshot: Snapshot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(signal wait, run, queue) arrays that every path evaluated on ``snapshot`` reads."""

@@ -265,7 +265,8 @@ async def open_resources(settings: Settings) -> Resources:
     resources: Resources | None = None
     try:
         planner = await asyncio.to_thread(
-            Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice
+            Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice,
+            load_charge_s=settings.load_charge_s,
         )
         live = LiveState(network, stale_after_s=settings.stale_after_s)
         # The operator map's edge listing, built now so that no page load waits for it.

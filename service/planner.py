@@ -275,11 +275,15 @@ def _snapshot_key(snapshot: Snapshot) -> tuple[int, float, float]:
 class Planner:
     """Plans routes on one road network; build once per node, call ``plan`` from any thread."""
 
-    def __init__(self, network: RoadNetwork, *, k: int = 4, incremental: bool = True, choice: RouteChoice = "model") -> None:
+    def __init__(
+        self, network: RoadNetwork, *, k: int = 4, incremental: bool = True, choice: RouteChoice = "model", load_charge_s: float = 0.0
+    ) -> None:
         """``k``: candidates per request when the request does not say. ``incremental``: score with
         the cached base pass (the service); False runs the full batched ``forward`` per request
         (same Q-values to float precision; benchmarks and checks compare the two). ``choice``:
-        how the route is picked among the scored candidates (``Settings.route_choice``)."""
+        how the route is picked among the scored candidates (``Settings.route_choice``).
+        ``load_charge_s``: the searches' and Ta's load charge (``Settings.load_charge_s``), for the
+        ``model`` and ``greedy`` choices only."""
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"k must be a positive number of candidate paths, got {k!r}")
         if choice not in ROUTE_CHOICES:
@@ -288,7 +292,7 @@ class Planner:
         self.choice = choice
         self.k = k
         self.incremental = incremental
-        self.generator = CandidateGenerator(network)
+        self.generator = CandidateGenerator(network, load_charge_s=load_charge_s if choice in ("model", "greedy") else 0.0)
         self.features = FeatureBuilder(network)
         self._cache: OrderedDict[str, _BaseEntry] = OrderedDict()
         self._lock = threading.Lock()

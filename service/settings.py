@@ -140,6 +140,11 @@ class Settings(BaseSettings):
     """How a route is chosen among the K candidates: ``model`` (the active models' Q-values), or,
     as baselines for side-by-side evaluation, ``greedy`` (the best immediate reward under the
     selected model's weights), ``fastest`` (the least ETA) or ``shortest`` (the least length)."""
+    load_charge_s: float = Field(default=0.6, ge=0, le=60)
+    """Seconds a ``model`` or ``greedy`` route pays on an edge per lane for each running vehicle
+    still to drive it (``models.paths.load_charge``), so a node that routes much of the traffic
+    spreads it; 0 plans on the live state alone. ``fastest`` and ``shortest`` never pay it (they
+    are the peers a navigation app stands for)."""
     k: int = Field(default=4, ge=1, le=8)
     """Candidate paths scored per route when the request does not say."""
     state_namespace: str = Field(default="default", pattern=STATE_NAMESPACE_PATTERN)

@@ -31,6 +31,7 @@ from models.paths import (
     CandidateGenerator,
     CandidatePath,
     edge_costs,
+    load_charge,
     shared_length_fraction,
     signal_wait,
     timed_route,
@@ -205,6 +206,27 @@ def test_long_red_makes_the_detour_fastest_with_hand_computed_times(hand) -> Non
     assert detour.junctions.tolist() == [A, C, D] and direct.junctions.tolist() == [A, B, D]
     assert (detour.source, detour.destination) == (A, D)
     assert detour.edge_ids(network) == ["AC", "CD"]
+
+
+def test_load_charge_sends_the_next_vehicle_round_the_edges_others_will_drive_by_hand(hand) -> None:
+    network, plain = hand
+    snapshot = hand_snapshot(network)
+    snapshot.future_usage = np.zeros(network.num_edges, dtype=np.int32)
+    snapshot.future_usage[AB] = 20  # twenty running vehicles still to drive AB (1 lane)
+    assert edge_list(plain.candidates(A, D, snapshot, k=1)[0]) == [AB, BD]  # 12 + 11 s on the live state
+    np.testing.assert_allclose(load_charge(network, snapshot, 1.5), [30, 0, 0, 0, 0, 0])
+    charged = CandidateGenerator(network, load_charge_s=1.5)
+    paths = charged.candidates(A, D, snapshot, k=4)
+    # AB now costs 12 + 20 x 1.5 = 42 s: direct 53 s, detour 25 + 21 = 46 s, parallel 45 + 11 = 56 s.
+    assert [edge_list(p) for p in paths] == [[AC, CD], [AB, BD], [AB2, BD]]
+    assert [p.actual_time for p in paths] == pytest.approx([46, 53, 56])
+    # The charge steers the choice; the ETA stays the walk on the live state.
+    direct = plain.path_from_edges([AB, BD], snapshot)
+    assert paths[1].eta_s == pytest.approx(direct.eta_s) and direct.actual_time == pytest.approx(23)
+    assert charged.path_from_edges([AB, BD], snapshot).actual_time == pytest.approx(53)
+    assert edge_list(charged.fastest_from_edge(EA, D, snapshot)) == [EA, AC, CD]
+    with pytest.raises(ValueError, match="load_charge_s"):
+        CandidateGenerator(network, load_charge_s=-1.0)
 
 
 def test_short_red_keeps_the_direct_path_fastest(hand) -> None:

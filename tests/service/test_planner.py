@@ -587,3 +587,25 @@ def test_baseline_route_choices_pick_by_eta_length_and_immediate_reward(network:
     assert shortest_differed > 0
     with pytest.raises(ValueError, match="route choice must be one of"):
         Planner(network, choice="random")  # type: ignore[arg-type]
+
+
+def test_load_charge_steers_model_and_greedy_but_not_the_fastest_and_shortest_peers(network: RoadNetwork, models: ModelSet) -> None:
+    snapshot = busy_snapshot(network, seed=11)
+    charge_s = 5.0
+    charged = {choice: Planner(network, k=4, choice=choice, load_charge_s=charge_s) for choice in ("model", "greedy", "fastest", "shortest")}
+    assert [charged[c].generator.settings.load_charge_s for c in ("model", "greedy", "fastest", "shortest")] == [charge_s, charge_s, 0.0, 0.0]
+    plain = Planner(network, k=4, choice="fastest")
+    plain_greedy = Planner(network, k=4, choice="greedy")
+    load = charge_s * snapshot.future_usage / np.maximum(network.lanes, 1)
+    moved = 0
+    for source, destination in routable_pairs(network, 12, seed=5):
+        assert charged["fastest"].plan(source, destination, snapshot, models).edges == plain.plan(source, destination, snapshot, models).edges
+        plan = charged["greedy"].plan(source, destination, snapshot, models)
+        edges = [network.edge_index[e] for e in plan.edges]
+        unloaded = plain.generator.path_from_edges(edges, snapshot)
+        # Ta carries the charge on every edge of the route; the ETA does not.
+        chosen = [c for c in plan.candidates if c["chosen"]][0]
+        assert chosen["eta_s"] == pytest.approx(unloaded.eta_s)  # the ETA is the walk on the live state
+        assert charged["greedy"].generator.path_from_edges(edges, snapshot).actual_time == pytest.approx(unloaded.actual_time + load[edges].sum())
+        moved += plan.edges != plain_greedy.plan(source, destination, snapshot, models).edges
+    assert moved > 0  # on a busy snapshot the charge changes some of greedy's routes
