@@ -1,4 +1,6 @@
-"""``edgeroute fleet evaluate``: the closed-loop evaluation (simulator_bridge.closed_loop)."""
+"""``edgeroute fleet evaluate``: the closed-loop evaluation (simulator_bridge.closed_loop);
+``fleet train`` and ``fleet compare``: closed-loop fine-tuning and its in-process check
+(simulator_bridge.fleet_training)."""
 
 from __future__ import annotations
 
@@ -69,6 +71,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--redis", help="Redis URL for the node and the state bus (default: a throwaway redis-server on loopback)")
     p.set_defaults(handler=_evaluate)
 
+    t = commands.add_parser("train", help="fine-tune a generic bundle in the closed loop, on the trips its choices slow down")
+    t.add_argument("--scenario", required=True, type=Path)
+    t.add_argument("--bundle", required=True, type=Path, help="the generic bundle to start from")
+    t.add_argument("--out", required=True, type=Path, help="folder for generic.bundle and generic.fleet-train.json")
+    t.add_argument("--period", default="evening")
+    t.add_argument("--episodes", type=int, default=48)
+    t.add_argument("--scales", type=_floats, default=(1.0, 1.3), help="demand scales the episodes cycle through")
+    t.add_argument("--shares", type=_floats, default=(0.3, 0.6, 1.0), help="routed shares p the episodes cycle through")
+    t.add_argument("--seed", type=int, default=6000, help="episode i drives seed + i (keep clear of the evaluation's 5000-5099)")
+    t.add_argument("--updates-per-episode", type=int, default=200)
+    t.set_defaults(handler=_train)
+
+    c = commands.add_parser("compare", help="model, greedy and fastest on the same in-process closed-loop episodes")
+    c.add_argument("--scenario", required=True, type=Path)
+    c.add_argument("--bundle", required=True, type=Path, help="the generic bundle whose Q-values the model policy uses")
+    c.add_argument("--out", required=True, type=Path, help="JSON file of every episode's summary")
+    c.add_argument("--period", default="evening")
+    c.add_argument("--scales", type=_floats, default=(1.0, 1.3))
+    c.add_argument("--shares", type=_floats, default=(0.3, 0.6, 1.0))
+    c.add_argument("--seeds", type=_seeds, default=tuple(range(5010, 5016)))
+    c.set_defaults(handler=_compare)
+
 
 @contextmanager
 def throwaway_redis() -> Iterator[str]:
@@ -125,4 +149,43 @@ def _evaluate(args: argparse.Namespace) -> int:
             evaluate_closed_loop(scenario, config, args.out, redis_url=url, bundles_dir=args.bundles, resume=args.resume)
     print((args.out / "report.md").read_text())
     print(f"wrote {args.out}/report.json, report.md, trips.csv and realized_vs_share.png")
+    return 0
+
+
+def _generic_bundle(path: Path, scenario):  # noqa: ANN001, ANN202
+    from models.bundle import load_bundle_bytes
+    from models.features import feature_spec
+
+    if not path.is_file():
+        raise EdgerouteError(f"--bundle {path}: no such file; give a generic .bundle trained on this scenario")
+    return load_bundle_bytes(path.read_bytes(), expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
+
+
+def _train(args: argparse.Namespace) -> int:
+    from simulator_bridge.fleet_training import FleetTrainConfig, fine_tune
+    from simulator_bridge.scenario import Scenario
+
+    scenario = Scenario.load(args.scenario)
+    scenario.reference_time(args.period)
+    config = FleetTrainConfig(
+        period=args.period, scales=args.scales, shares=args.shares, episodes=args.episodes, seed=args.seed,
+        updates_per_episode=args.updates_per_episode,
+    )  # fmt: skip
+    path = fine_tune(scenario, _generic_bundle(args.bundle, scenario), config, args.out)
+    print(f"wrote {path} and {args.out}/generic.fleet-train.json")
+    return 0
+
+
+def _compare(args: argparse.Namespace) -> int:
+    import json
+
+    from models.atomic_write import write_atomic
+    from simulator_bridge.fleet_training import compare
+    from simulator_bridge.scenario import Scenario
+
+    scenario = Scenario.load(args.scenario)
+    scenario.reference_time(args.period)
+    rows = compare(scenario, _generic_bundle(args.bundle, scenario), period=args.period, scales=args.scales, shares=args.shares, seeds=args.seeds)
+    write_atomic(args.out, json.dumps({"bundle": str(args.bundle), "episodes": rows}, indent=1) + "\n")
+    print(f"wrote {args.out}")
     return 0

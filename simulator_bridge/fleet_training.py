@@ -1,0 +1,354 @@
+"""Closed-loop fine-tuning: the route agent learns from trips that its own choices slow down.
+
+An episode is the closed-loop evaluation's demand (``closed_loop.episode_demand``: the period's
+background plus a share p of the window's trips, routed), run in one process without a service.
+Each routed trip asks the policy at its scheduled departure, drives the chosen candidate
+unchanged, and its transition is rewarded when it arrives: the paper's reward of the route with
+the *realized* trip time as Ta (scheduled departure to arrival, so the wait to enter a jammed road
+counts; a trip not home by the drain limit counts up to it). Sending everyone down one road then
+costs the later trips, which is what open-loop training cannot show (docs/closed-loop.md).
+
+Each transition is terminal (a contextual bandit: the TD target is the reward itself), because
+the reward already holds what the choice led to. Candidates are the planner's, with its load
+charge, and model inputs come from ``models.features.candidate_inputs``, as in serving.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import libsumo
+import numpy as np
+import torch
+
+from models.atomic_write import write_atomic
+from models.bundle import LoadedBundle, TrainingSummary, q_network, save_bundle, utc_now
+from models.dqn import DQNAgent, DQNConfig, ReplayBuffer, RouteObservation
+from models.features import FeatureBuilder, candidate_inputs
+from models.paths import CandidateGenerator, CandidatePath
+from models.qnet import QNetConfig
+from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
+from models.snapshot import Snapshot
+from models.travel_time import TravelTimeSmoother
+from simulator_bridge.closed_loop import ClosedLoopConfig, episode_demand, write_demand
+from simulator_bridge.errors import TrainConfigError
+from simulator_bridge.scenario import Scenario
+from simulator_bridge.simulation import Simulation
+
+FLEET_POLICIES = ("model", "greedy", "fastest")
+
+
+@dataclass(frozen=True)
+class FleetTrainConfig:
+    """One closed-loop fine-tuning run of a generic bundle."""
+
+    period: str = "evening"
+    """Scenario period whose demand is driven."""
+    scales: tuple[float, ...] = (1.0, 1.3)
+    """Demand scales (``closed_loop.scale_trips``); episode i uses scales[i % len]."""
+    shares: tuple[float, ...] = (0.3, 0.6, 1.0)
+    """Routed shares p; episode i uses shares[(i // len(scales)) % len]."""
+    episodes: int = 24
+    """Training episodes."""
+    seed: int = 6000
+    """Episode i drives seed + i; keep clear of the evaluation's seeds (5000-5099)."""
+    window_s: float = 600.0
+    """Trips departing this long after the period's reference time are routed or background."""
+    drain_s: float = 600.0
+    """Simulated time after the window for the trips to arrive."""
+    k: int = 4
+    """Candidates per request."""
+    load_charge_s: float = 0.6
+    """The candidate search's load charge (``Settings.load_charge_s``): train on what serving sees."""
+    epsilon: float = 0.1
+    """ε-greedy exploration over the candidates (the parent already ranks them well)."""
+    learning_rate: float = 1e-4
+    """Adam step size; small, as this fine-tunes a trained network on noisy realized rewards."""
+    batch_size: int = 32
+    """Transitions per gradient step."""
+    updates_per_episode: int = 150
+    """Gradient steps after each episode, on the replay of every episode so far."""
+    buffer_size: int = 20_000
+    """Replay capacity in transitions (a p = 1 episode adds about 800)."""
+    version: int = 2
+    """Version number written into the bundle."""
+
+    def __post_init__(self) -> None:
+        if not self.scales or any(not 0 < s <= 10 for s in self.scales):
+            raise TrainConfigError(f"FleetTrainConfig.scales must be demand scales in (0, 10], got {self.scales}")
+        if not self.shares or any(not 0 < p <= 1 for p in self.shares):
+            raise TrainConfigError(f"FleetTrainConfig.shares must be routed shares in (0, 1], got {self.shares}")
+        for name in ("episodes", "k", "batch_size", "updates_per_episode", "buffer_size", "version"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TrainConfigError(f"FleetTrainConfig.{name} must be a positive integer, got {value!r}")
+        if not (0 <= self.epsilon <= 1 and self.learning_rate > 0 and self.window_s > 0 and self.drain_s >= 0 and self.load_charge_s >= 0):
+            raise TrainConfigError("FleetTrainConfig: epsilon must be in [0, 1], learning_rate and window_s > 0, drain_s and load_charge_s >= 0")
+
+    def episode_setting(self, episode: int) -> tuple[float, float, int]:
+        """(scale, share, seed) of training episode ``episode`` (0-based)."""
+        scale = self.scales[episode % len(self.scales)]
+        share = self.shares[(episode // len(self.scales)) % len(self.shares)]
+        return scale, share, self.seed + episode
+
+
+@dataclass
+class FleetRequest:
+    """One routed trip's request: what the policy saw and what it chose."""
+
+    vehicle_id: str
+    scheduled_s: float
+    ideal_time: float
+    snapshot: Snapshot
+    candidates: list[CandidatePath]
+    observation: RouteObservation | None
+    action: int = 0
+
+
+Policy = Callable[[FleetRequest], int]
+"""Chooses a candidate index for a request."""
+
+
+@dataclass
+class FleetEpisode:
+    """What one in-process closed-loop episode gave: every routed trip and the city."""
+
+    scale: float
+    share: float
+    seed: int
+    policy: str
+    routed: list[dict] = field(default_factory=list)
+    """Per routed trip: vehicle_id, scheduled_s, ideal_time, chosen Ta, trip_time_s (scheduled departure
+    to arrival, or to the limit), arrived, duration_s (insertion to arrival, arrived trips)."""
+    city_trip_time_s: float = math.nan
+    """Mean trip time at the limit of every trip of the window, routed or not."""
+    wall_s: float = 0.0
+
+    def summary(self) -> dict[str, float]:
+        durations = [r["duration_s"] for r in self.routed if r["arrived"]]
+        return {
+            "scale": self.scale,
+            "share": self.share,
+            "seed": self.seed,
+            "policy": self.policy,
+            "routed": len(self.routed),
+            "arrived": float(np.mean([r["arrived"] for r in self.routed])) if self.routed else math.nan,
+            "realized_mean_s": float(np.mean(durations)) if durations else math.nan,
+            "trip_time_at_limit_s": float(np.mean([r["trip_time_s"] for r in self.routed])) if self.routed else math.nan,
+            "city_trip_time_s": self.city_trip_time_s,
+            "wall_s": round(self.wall_s, 1),
+        }
+
+
+def run_fleet_episode(
+    scenario: Scenario,
+    period: str,
+    *,
+    scale: float,
+    share: float,
+    seed: int,
+    window_s: float,
+    drain_s: float,
+    generator: CandidateGenerator,
+    features: FeatureBuilder | None,
+    weights: RewardWeights,
+    k: int,
+    policy: Policy,
+    policy_name: str,
+    on_arrival: Callable[[FleetRequest, float], None] | None = None,
+) -> FleetEpisode:
+    """One episode: route the share ``share`` of the window's trips with ``policy`` at their
+    departure; ``on_arrival(request, trip_time_s)`` sees every routed trip once, when it arrives
+    or, for one still driving, at the drain limit. ``features`` None skips the model inputs."""
+    network = scenario.network
+    config = ClosedLoopConfig(period=period, shares=(share,), window_s=window_s, drain_s=drain_s)
+    demand = episode_demand(scenario, config, scale, seed, share)
+    routed_ids = {t.vehicle_id for t in demand.routed}
+    started = time.perf_counter()
+    outcome = FleetEpisode(scale, share, seed, policy_name)
+    pending = list(demand.routed)
+    requests: dict[str, FleetRequest] = {}
+    window = {t.vehicle_id: t.depart_s for t in demand.trips if demand.window[0] <= t.depart_s < demand.window[1]}
+    arrived_at: dict[str, float] = {}
+    departed_at: dict[str, float] = {}
+    end_s = demand.window[1] + drain_s
+    smoother = TravelTimeSmoother(network)
+    with tempfile.TemporaryDirectory(prefix="edgeroute-fleet-train-") as tmp:
+        route_file = Path(tmp) / "background.rou.xml"
+        write_demand(route_file, [t for t in demand.trips if t.vehicle_id not in routed_ids], rerouting=demand.background_rerouting)
+        vtypes = [p for p in scenario.demand_files(period) if p.name.endswith(".add.xml")]
+        with Simulation(scenario, period, seed=seed, demand_files=[*vtypes, route_file]) as sim:
+            while sim.sim_time < end_s:
+                sim.step()
+                now = sim.sim_time
+                for vid in libsumo.simulation.getDepartedIDList():
+                    departed_at[vid] = now - 1.0
+                for vid in libsumo.simulation.getArrivedIDList():
+                    arrived_at[vid] = now - 1.0
+                    request = requests.get(vid)
+                    if request is not None and on_arrival is not None:
+                        on_arrival(request, arrived_at[vid] - request.scheduled_s)
+                snapshot = smoother.update(sim.read_snapshot())
+                while pending and pending[0].depart_s <= now:
+                    trip = pending.pop(0)
+                    source = int(network.edge_from[network.edge_index[trip.edges[0]]])
+                    destination = int(network.edge_to[network.edge_index[trip.edges[-1]]])
+                    candidates = generator.candidates(source, destination, snapshot, k=k)
+                    ideal_time = generator.ideal_time(source, destination)
+                    observation = None
+                    if features is not None:
+                        masks, valid, candidate_x = candidate_inputs(weights, network, snapshot, candidates, ideal_time, k)
+                        observation = RouteObservation(features.build(snapshot, source, destination), masks, valid, candidate_x)
+                    request = FleetRequest(trip.vehicle_id, trip.depart_s, ideal_time, snapshot, candidates, observation)
+                    request.action = int(policy(request))
+                    sim.add_vehicle(trip.vehicle_id, candidates[request.action].edge_ids(network), type_id=trip.type_id)
+                    requests[trip.vehicle_id] = request
+    for vid, request in requests.items():
+        home = vid in arrived_at
+        trip_time = (arrived_at[vid] if home else end_s) - request.scheduled_s
+        if not home and on_arrival is not None:
+            on_arrival(request, trip_time)
+        outcome.routed.append(
+            {
+                "vehicle_id": vid,
+                "scheduled_s": request.scheduled_s,
+                "ideal_time": request.ideal_time,
+                "actual_time": request.candidates[request.action].actual_time,
+                "trip_time_s": trip_time,
+                "arrived": home,
+                "duration_s": arrived_at[vid] - departed_at.get(vid, request.scheduled_s) if home else None,
+            }
+        )
+    outcome.city_trip_time_s = float(np.mean([arrived_at.get(v, end_s) - d for v, d in window.items()])) if window else math.nan
+    outcome.wall_s = time.perf_counter() - started
+    return outcome
+
+
+def realized_reward(weights: RewardWeights, scenario: Scenario, request: FleetRequest, trip_time_s: float) -> float:
+    """The paper's reward of the chosen route with the realized trip time as Ta."""
+    path = request.candidates[request.action]
+    breakdown = route_reward_from_snapshot(
+        weights, scenario.network, request.snapshot, path.edges, ideal_time=request.ideal_time, actual_time=max(trip_time_s, 1e-3)
+    )
+    return float(breakdown.total)
+
+
+def policies(agent: DQNAgent | None, weights: RewardWeights, network) -> dict[str, Policy]:  # noqa: ANN001
+    """The in-process stand-ins of the node's route choices: the model's Q-values (``agent``),
+    greedy best-of-K on the immediate reward, and the fastest candidate."""
+    chosen: dict[str, Policy] = {
+        "greedy": lambda r: int(np.argmax(candidate_rewards(weights, network, r.snapshot, r.candidates, ideal_time=r.ideal_time))),
+        "fastest": lambda r: int(np.argmin([p.actual_time for p in r.candidates])),
+    }
+    if agent is not None:
+        chosen["model"] = lambda r: agent.greedy_action(r.observation)  # type: ignore[arg-type]
+    return chosen
+
+
+def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig, out_dir: Path, *, bundle_id: str = "generic", log: Callable[[str], None] = print) -> Path:
+    """Fine-tune ``parent`` (a generic bundle) in the closed loop; writes ``<out_dir>/<bundle_id>.bundle``
+    and ``<bundle_id>.fleet-train.json`` (every episode's summary and the losses)."""
+    if parent.manifest.kind != "generic":
+        raise TrainConfigError(f"closed-loop fine-tuning starts from a generic bundle, got {parent.manifest.kind} {parent.manifest.id!r}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    weights = parent.manifest.weights()
+    torch.set_num_threads(1)
+    dqn = DQNConfig(seed=config.seed, learning_rate=config.learning_rate, batch_size=config.batch_size, buffer_size=config.buffer_size, gamma=0.0, learning_starts=0)
+    agent = DQNAgent(dqn, QNetConfig.from_dict(parent.manifest.architecture))
+    agent.load_q_weights(q_network(parent).state_dict())
+    buffer = ReplayBuffer(config.buffer_size, seed=config.seed)
+    rng = np.random.default_rng(config.seed)
+    network = scenario.network
+    generator = CandidateGenerator(network, load_charge_s=config.load_charge_s)
+    features = FeatureBuilder(network)
+
+    def explore(request: FleetRequest) -> int:
+        return agent.act(request.observation, config.epsilon, rng)  # type: ignore[arg-type]
+
+    def remember(request: FleetRequest, trip_time_s: float) -> None:
+        reward = realized_reward(weights, scenario, request, trip_time_s)
+        buffer.add(request.observation, request.action, reward, request.observation, True)  # type: ignore[arg-type]
+
+    rows = []
+    started = time.perf_counter()
+    for episode in range(config.episodes):
+        scale, share, seed = config.episode_setting(episode)
+        result = run_fleet_episode(
+            scenario, config.period, scale=scale, share=share, seed=seed, window_s=config.window_s, drain_s=config.drain_s,
+            generator=generator, features=features, weights=weights, k=config.k, policy=explore, policy_name="model",
+            on_arrival=remember,
+        )  # fmt: skip
+        losses = [agent.update(buffer.sample(config.batch_size))["loss"] for _ in range(config.updates_per_episode)] if len(buffer) >= config.batch_size else []
+        row = {**result.summary(), "episode": episode, "loss": float(np.mean(losses)) if losses else math.nan, "buffer": len(buffer)}
+        rows.append(row)
+        log(json.dumps(row))
+    wall = time.perf_counter() - started
+    manifest = parent.manifest.model_copy(
+        update={
+            "version": config.version,
+            "training": TrainingSummary(
+                episodes=config.episodes,
+                best_eval_reward=parent.manifest.training.best_eval_reward,
+                seed=config.seed,
+                date=utc_now(),
+                scenario=scenario.root.name,
+                period=config.period,
+                episodes_per_minute=round(config.episodes / (wall / 60.0), 3),
+                parent=parent.manifest.ref,
+            ),
+        }
+    )
+    path = out_dir / f"{bundle_id}.bundle"
+    save_bundle(path, manifest, {k: v.clone() for k, v in agent.q_network.state_dict().items()})
+    write_atomic(
+        out_dir / f"{bundle_id}.fleet-train.json",
+        json.dumps({"config": asdict(config), "parent": parent.manifest.ref, "wall_s": round(wall, 1), "episodes": rows}, indent=1),
+    )
+    return path
+
+
+def compare(
+    scenario: Scenario,
+    bundle: LoadedBundle,
+    *,
+    period: str,
+    scales: Sequence[float],
+    shares: Sequence[float],
+    seeds: Sequence[int],
+    window_s: float = 600.0,
+    drain_s: float = 600.0,
+    load_charge_s: float = 0.6,
+    policy_names: Sequence[str] = FLEET_POLICIES,
+    log: Callable[[str], None] = print,
+) -> list[dict]:
+    """Every policy on the same in-process episodes: ``model`` (``bundle``'s Q-values) and ``greedy``
+    on the load-charged candidates, ``fastest`` on the live state alone (the peer)."""
+    network = scenario.network
+    weights = bundle.manifest.weights()
+    agent = DQNAgent(DQNConfig(), QNetConfig.from_dict(bundle.manifest.architecture))
+    agent.load_q_weights(q_network(bundle).state_dict())
+    chosen = policies(agent, weights, network)
+    charged, plain = CandidateGenerator(network, load_charge_s=load_charge_s), CandidateGenerator(network)
+    features = FeatureBuilder(network)
+    rows = []
+    for scale in scales:
+        for share in shares:
+            for seed in seeds:
+                for name in policy_names:
+                    result = run_fleet_episode(
+                        scenario, period, scale=scale, share=share, seed=seed, window_s=window_s, drain_s=drain_s,
+                        generator=plain if name == "fastest" else charged, features=features if name == "model" else None,
+                        weights=weights, k=bundle.manifest.k, policy=chosen[name], policy_name=name,
+                    )  # fmt: skip
+                    rows.append(result.summary())
+                    log(json.dumps(rows[-1]))
+    return rows
+
+
+__all__ = ["FleetEpisode", "FleetRequest", "FleetTrainConfig", "compare", "fine_tune", "realized_reward", "run_fleet_episode"]

@@ -1,0 +1,84 @@
+"""Closed-loop fine-tuning: the realized reward by hand, the episode cycle, and a short real run
+(SUMO) whose transitions are the routed trips and whose bundle serves like its parent."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from models.bundle import load_bundle_bytes
+from models.features import feature_spec
+from models.paths import CandidateGenerator
+from models.rewards import RewardWeights, time_reward
+from models.snapshot import Snapshot
+from service.planner import ModelSet, Planner
+from simulator_bridge.errors import TrainConfigError
+from simulator_bridge.fleet_training import FleetRequest, FleetTrainConfig, compare, fine_tune, realized_reward
+from simulator_bridge.scenario import Scenario
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def scenario(default_scenario_dir: Path) -> Scenario:
+    return Scenario.load(default_scenario_dir)
+
+
+def _parent(scenario: Scenario):  # noqa: ANN202
+    data = (REPO / "bundles" / "default" / "generic.bundle").read_bytes()
+    return load_bundle_bytes(data, expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
+
+
+def test_realized_reward_is_the_papers_reward_with_the_trip_time_as_ta(scenario: Scenario) -> None:
+    network = scenario.network
+    snapshot = Snapshot.free_flow(network)  # no occupancy: the flow term is 1
+    generator = CandidateGenerator(network)
+    first = 0
+    source, destination = int(network.edge_from[first]), int(network.edge_to[network.successors(first)[0]])
+    candidates = generator.candidates(source, destination, snapshot, k=2)
+    ideal = generator.ideal_time(source, destination)
+    request = FleetRequest("v", 0.0, ideal, snapshot, candidates, None, action=0)
+    weights = RewardWeights.GENERIC  # 0 / 0.7 / 0.3
+    # Arriving in the ideal time: 0.7 x 1 + 0.3 x 1; twice the ideal: 0.7 x (1 - erf(1)) + 0.3.
+    assert realized_reward(weights, scenario, request, ideal) == pytest.approx(1.0)
+    assert realized_reward(weights, scenario, request, 2 * ideal) == pytest.approx(0.7 * (1 - math.erf(1.0)) + 0.3)
+    assert time_reward(ideal, 2 * ideal) == pytest.approx(1 - math.erf(1.0))
+
+
+def test_episodes_cycle_through_scales_then_shares_on_fresh_seeds() -> None:
+    config = FleetTrainConfig(scales=(1.0, 1.3), shares=(0.3, 1.0), seed=6000)
+    assert [config.episode_setting(i) for i in range(5)] == [
+        (1.0, 0.3, 6000), (1.3, 0.3, 6001), (1.0, 1.0, 6002), (1.3, 1.0, 6003), (1.0, 0.3, 6004),
+    ]  # fmt: skip
+    for bad in ({"shares": (0.0,)}, {"scales": ()}, {"episodes": 0}, {"epsilon": 2.0}):
+        with pytest.raises(TrainConfigError):
+            FleetTrainConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_a_short_run_learns_from_every_routed_trip_and_writes_a_bundle_that_serves(scenario: Scenario, tmp_path: Path) -> None:
+    parent = _parent(scenario)
+    config = FleetTrainConfig(episodes=2, scales=(1.0,), shares=(0.3,), window_s=60.0, drain_s=300.0, updates_per_episode=3, seed=7)
+    path = fine_tune(scenario, parent, config, tmp_path, log=lambda _: None)
+    child = load_bundle_bytes(path.read_bytes(), expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
+    assert child.manifest.kind == "generic" and child.manifest.training.parent == parent.manifest.ref
+    assert child.manifest.version == config.version and child.manifest.weights() == parent.manifest.weights()
+    changed = [k for k in parent.state_dict if not np.allclose(parent.state_dict[k].numpy(), child.state_dict[k].numpy())]
+    assert changed  # the updates moved the weights
+    log = json.loads((tmp_path / "generic.fleet-train.json").read_text())
+    episodes = log["episodes"]
+    assert len(episodes) == 2 and all(e["routed"] > 0 for e in episodes)
+    # Every routed trip gave one transition, arrived or not.
+    assert episodes[-1]["buffer"] == sum(e["routed"] for e in episodes)
+    assert all(0 < e["arrived"] <= 1 and e["trip_time_at_limit_s"] > 0 for e in episodes)
+    # The child serves like any generic bundle.
+    network = scenario.network
+    plan = Planner(network, k=4).plan(int(network.edge_from[0]), int(network.edge_to[network.successors(0)[0]]), Snapshot.free_flow(network), ModelSet.from_bundles([child]))
+    assert plan.model["id"] == "generic" and plan.model["version"] == config.version
+    # The in-process comparison runs every policy on the same trips.
+    rows = compare(scenario, child, period=config.period, scales=[1.0], shares=[0.3], seeds=[7], window_s=60.0, drain_s=300.0, log=lambda _: None)
+    assert [r["policy"] for r in rows] == ["model", "greedy", "fastest"]
+    assert len({r["routed"] for r in rows}) == 1 and rows[0]["routed"] > 0
