@@ -1,39 +1,13 @@
 """Driver behaviour: label edge traversals aggressive or normal, in bulk and live (paper Sec. IV-B).
 
-The classifier is a transparent threshold rule over the paper's four behaviour features
-(longitudinal acceleration, lateral acceleration, time headway, speed); docs/trajectories.md
-gives the thresholds and where each one comes from. In short, every sample is checked against
-five published indicators:
-
-==================  ============================================  ===========  =========
-indicator           sample condition                              min share    source
-==================  ============================================  ===========  =========
-harsh_acceleration  longitudinal acceleration >= 0.35 g          5 %          [1]
-harsh_braking       longitudinal acceleration <= -0.45 g         5 %          [1]
-sharp_turn          abs(lateral acceleration) >= 0.50 g          5 %          [1]
-short_headway       time headway < 1.0 s while moving >= 5 m/s    10 %         [2]
-speeding            speed > 1.1 x the edge's speed limit          10 %         [3]
-==================  ============================================  ===========  =========
-
-A traversal's *score* is the largest ratio share / min share over the indicators, and the
-traversal is aggressive when the score is at least 1, i.e. when any indicator holds for at least
-its minimum share of the traversal's samples. Events (the g-force indicators) are short by
-nature, so 5 % (1 s of a 20 s traversal) suffices; headway and speed describe a state, so they
-must hold for 10 % (2 s of 20 s, one 2-second-rule interval).
-
-**Uninformative traversals.** A traversal on which the driver had little free movement (fewer
-than ``min_free_share`` = 30 % of its samples at ``free_speed_mps`` = 5 m/s or faster, i.e.
-queued for more than 70 % of it) is labelled ``uninformative`` unless it is aggressive anyway: in a queue every driver
-creeps, so neither speeding, tailgating above 5 m/s nor a hard start is possible, and "no
-indicator fired" says nothing about the driver's style. Counting such traversals as normal makes
-congested roads look preferred. The preference identifier does not count them (see
-models/profiling.py for why it drops the aggressive ones among them too).
-
-[1] Simons-Morton et al., "Crash and risky driving involvement among novice adolescent drivers
-    and their parents", Am. J. Public Health 101(12), 2011 (elevated g-force events).
-[2] Vogel, "A comparison of headway and time to collision as safety indicators", Accident
-    Analysis & Prevention 35(3), 2003 (headways under 1 s as dangerous).
-[3] UK NPCC (formerly ACPO) speed enforcement guidance: enforcement from limit + 10 % + 2 mph.
+A transparent threshold rule over the paper's four behaviour features (longitudinal and lateral
+acceleration, time headway, speed): each sample is checked against five published indicators
+(harsh acceleration, harsh braking, sharp turn, short headway, speeding; ``BehaviourThresholds``).
+A traversal's score is the largest share / min share over the indicators, and it is aggressive
+when the score is at least 1, i.e. when any indicator holds for at least its minimum share of the
+samples. A traversal with little free movement (under ``min_free_share`` of its samples at
+``free_speed_mps`` or faster) is ``uninformative`` unless it is aggressive anyway.
+Design notes (thresholds and their sources): docs/architecture.md#models-behaviour
 """
 
 from __future__ import annotations
@@ -70,7 +44,7 @@ class Behaviour(str, enum.Enum):
 
 @dataclass(frozen=True)
 class BehaviourThresholds:
-    """Thresholds of the aggressive-driving rule; defaults are the published values in the module docstring."""
+    """Thresholds of the aggressive-driving rule; defaults are the published values (docs/architecture.md#models-behaviour)."""
 
     harsh_acceleration_mps2: float = 0.35 * G
     """A sample accelerating at least this hard is a rapid start (0.35 g, Simons-Morton et al. 2011)."""

@@ -2,28 +2,11 @@
 
 One transition is one route request: the observation is the request's graph and its K candidate
 masks, the action the index of the chosen candidate, the reward the paper's r of that route. The
-pieces, which the SUMO training loop in ``simulator_bridge`` drives:
-
-* ``DQNConfig``: the hyperparameters, one docstring each;
-* ``linear_schedule``: the decaying ε of ε-greedy exploration;
-* ``ReplayBuffer``: a seeded ring buffer that stores what differs between transitions of one
-  network (per-request node flags, per-snapshot edge features, candidate masks) and what they
-  share (road topology, static junction features) once;
-* ``DQNAgent``: Q-network, target network, Adam, ``act`` (ε-greedy over the valid candidates) and
-  ``update`` (one gradient step on a replay batch).
-
-A typical loop, with ``obs``/``next_obs`` as ``RouteObservation``::
-
-    agent = DQNAgent(DQNConfig(seed=seed))
-    buffer = ReplayBuffer(agent.config.buffer_size, seed=seed)
-    rng = np.random.default_rng(seed)
-    for step in range(total_steps):
-        action = agent.act(obs, agent.epsilon_at(step), rng)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        buffer.add(obs, action, reward, next_obs, terminated)
-        if agent.train_due(step):
-            agent.update(buffer.sample(agent.config.batch_size))
-        obs = env.reset()[0] if terminated or truncated else next_obs
+pieces: ``DQNConfig`` (the hyperparameters), ``linear_schedule`` (the ε of ε-greedy),
+``ReplayBuffer`` (a seeded ring buffer that stores what a network's transitions share once) and
+``DQNAgent`` (Q-network, target network, Adam, ``act`` and ``update``); the SUMO training loop in
+``simulator_bridge`` drives them.
+Design notes (and a typical loop): docs/architecture.md#models-dqn
 """
 
 from __future__ import annotations

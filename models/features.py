@@ -1,64 +1,14 @@
 """Graph tensors for the Q-network: node and edge features of one snapshot and one request.
 
-Every feature is a fraction, a ratio, or a flag, so a model trained on one network reads another
-network's features on the same scale (no absolute metres, seconds or vehicle counts). The exact
-list, in column order, is ``EDGE_FEATURES`` / ``NODE_FEATURES``; ``feature_spec()`` is what a model
-bundle records and the loader compares.
-
-Edge features (``edge_attr``, one row per directed road, in ``RoadNetwork`` edge order). Capacity
-means the number of standing cars the edge holds: ``length * lanes / 7.5 m`` (5 m car plus 2.5 m
-SUMO minGap), at least 1.
-
-====================  ===================================================================
-occupancy             ρ as the snapshot gives it (fraction of length covered), clipped 0..1
-vehicle_density       vehicle count U / capacity, clipped 0..1
-speed_ratio           mean speed / speed limit, clipped 0..1.5
-travel_time_ratio     log(clip(ξ / free-flow time, 0.5, 50)) / log 50: 0 at free flow, 1 at 50x
-lanes                 min(ψ, 3) / 3
-length_ratio          log(clip(χ / the network's median edge length, 1/20, 20)) / log 20, in -1..1
-road_curved           1 when ζ is curved
-junction_complex      1 when ν is complex (roundabout or 5+ legs at the end junction)
-future_usage          log(1 + clip(F / capacity, 0, 4)) / log 5, in 0..1
-signal_wait           time to green / 120 s, clipped 0..1 (120 s: a long urban signal cycle)
-signalised            1 when a traffic light controls the edge's end
-traffic_high          1 when occupancy >= TRAFFIC_HIGH_OCCUPANCY (the κ of the preference vector)
-====================  ===================================================================
-
-The Q-network appends one more edge column per candidate, ``selected`` (1 on the candidate's
-edges, 0 elsewhere), which is why it is not in ``GraphFeatures.edge_attr``.
-
-Node features (``node_x``, one row per junction):
-
-====================  ===================================================================
-in_degree             incoming roads / 4, clipped 0..2 (a four-way crossing is 1)
-out_degree            outgoing roads / 4, clipped 0..2
-signalised            1 when a traffic light controls an incoming road
-roundabout            1 when the junction belongs to a roundabout
-is_source             1 at the request's source junction
-is_destination        1 at the request's destination junction
-====================  ===================================================================
-
-Candidate features (``candidate_x``, one row per candidate path, from ``candidate_features``):
-
-====================  ===================================================================
-time_excess           min(|Ta − Ti| / Ti, 3) / 3: the time reward's argument (Ti the request's)
-free_flow_excess      min((Ti(route) − Ti) / Ti, 3) / 3: the route's detour at free flow
-signal_wait_share     expected signal wait / Ta, 0..1
-immediate_reward      the candidate's reward r = ω_p r_p + ω_t r_t + ω_f r_f under the scoring
-                      model's own weights (and attribute vector), 0..1
-====================  ===================================================================
-
-The first three are ratios of the request's own times, and the fourth is a reward in 0..1, so
-none carries a network's absolute scale. The message passing sees every road's travel-time
-*ratio* but not its seconds, so without the ratios the network cannot add a path's seconds up
-against the request's ideal time, which is what r_t scores. With ``QNetConfig.q_adds_immediate_reward``
-the Q-value is ``immediate_reward`` plus the MLP's output, which then learns only what follows.
-
-The two request flags make the Q-value depend on where the driver goes. They sit on the first and
-last junction of every candidate, so they fall inside each candidate's changed neighbourhood and
-the incremental scorer's base pass (flags all zero) stays shared by all requests on one snapshot.
-Request features that touch every node (e.g. distance to the destination) would break that
-sharing, so there are none.
+Every feature is a fraction, a ratio or a flag, so a model trained on one network reads another
+network's features on the same scale (no absolute metres, seconds or vehicle counts). The columns,
+in order and with their formulas, are ``EDGE_FEATURES``, ``NODE_FEATURES`` and
+``CANDIDATE_FEATURES``; ``feature_spec()`` is what a bundle records and the loader compares. An
+edge's capacity is ``length * lanes / 7.5 m``, at least 1; the Q-network appends a ``selected``
+edge column per candidate. The request flags (``is_source``, ``is_destination``) sit on every
+candidate's end junctions only, so the incremental scorer's base pass stays shared by all requests
+on one snapshot; no request feature touches every node.
+Design notes: docs/architecture.md#models-features
 """
 
 from __future__ import annotations

@@ -1,29 +1,15 @@
 """Map matching: which directed edge each position of a trace was driven on.
 
-A hidden Markov model over candidate edges, decoded with Viterbi (after Newson & Krumm, "Hidden
-Markov map matching through noise and sparseness", ACM SIGSPATIAL 2009), so that the answer uses
-the whole trace instead of the nearest edge alone:
+A hidden Markov model over candidate edges, decoded with Viterbi (after Newson & Krumm, ACM
+SIGSPATIAL 2009), so that the answer uses the whole trace instead of the nearest edge alone:
 
-* **Candidates**: the ``max_candidates`` nearest edges within ``search_radius_m`` of the position.
-  All edge polylines are cut once into short pieces whose midpoints go into a scipy ``cKDTree``;
-  distances to the pieces are computed vectorised over every (sample, piece) pair.
-* **Emission** (log): ``-0.5 (d / gps_sigma_m)^2 + heading_concentration * (cos(dtheta) - 1)``,
-  a Gaussian in the distance ``d`` to the edge plus a von Mises term in the angle ``dtheta``
-  between the direction of travel and the edge's direction at the nearest point. The heading term
-  is what separates the two directions of a two-way street, whose polylines are metres apart.
-  It is left out where the trace has not moved far enough for its direction to be known.
-* **Transition** (log): a connectivity term plus Newson & Krumm's route-length term. Connectivity:
-  0 to stay on the same edge, ``successor_log_prob`` to move onto an edge that leaves the previous
-  edge's end junction, ``two_hop_log_prob`` for an edge two junctions on (a short edge skipped
-  between samples), ``disconnected_log_prob`` otherwise, so jumping sideways to a parallel road is
-  expensive however close it is. Route length: ``-|route - observed| / transition_scale_m``, where
-  ``route`` is the distance along the network from the previous projected point to this one (along
-  the same edge, or to the end of the previous edge and on into the next) and ``observed`` the
-  straight-line distance between the two positions. This is what rules out a U-turn onto the
-  opposite direction in the middle of a road: that route runs to the junction and back.
+* candidates: the ``max_candidates`` nearest edges within ``search_radius_m`` (a cKDTree of pieces);
+* emission (log): ``-0.5 (d / gps_sigma_m)^2 + heading_concentration * (cos(dtheta) - 1)``;
+* transition (log): connectivity (same edge, successor, two hops, disconnected) plus
+  ``-|route - observed| / transition_scale_m``.
 
-For speed, Viterbi runs on samples thinned to about one per ``spacing_m`` of travel; every other
-sample takes whichever of its two neighbouring decoded edges it lies nearer to.
+Viterbi runs on samples thinned to about one per ``spacing_m``; every other sample takes the nearer
+of its two neighbouring decoded edges. Design notes: docs/architecture.md#models-map-matching
 """
 
 from __future__ import annotations

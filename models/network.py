@@ -1,52 +1,14 @@
-"""The static road network: junctions (nodes) and directed roads (edges).
+"""The static road network: junctions (nodes) and directed roads (edges), from a SUMO ``.net.xml``.
 
-Loaded from a SUMO ``.net.xml`` with sumolib; no libsumo here. Junctions and edges keep their
-SUMO ids, and their array indices follow the sorted ids, so the same net always gives the same
-indices.
-
-Two derived attributes follow documented rules:
-
-* **Road type** (``ROAD_STRAIGHT``/``ROAD_CURVED``): an edge is *curved* when its shape bends. We
-  sum the absolute heading change between consecutive shape segments (ignoring segments shorter
-  than 1 m, which are digitisation noise) and call the edge curved when that total exceeds
-  ``CURVE_TURN_DEG`` (30 degrees) or when its sinuosity (polyline length / chord length) exceeds
-  ``CURVE_SINUOSITY`` (1.05). Both bounds come from the same idea: a road whose driver must keep
-  steering, rather than one that merely is not axis-aligned.
-* **Complexity** (``JUNCTION_SIMPLE``/``JUNCTION_COMPLEX``): an edge is *complex* when the junction
-  at its end is part of a roundabout, or has ``COMPLEX_MIN_LEGS`` (5) or more legs. A leg is a
-  neighbouring junction reached by a road in either direction, so a plain four-way crossing is
-  simple and a five-way star or any roundabout node is complex.
-
-``signalised`` is true when a traffic light controls at least one connection leaving the edge;
-``tls_id`` and ``tls_link_index`` say which light and which link of its state string.
-
-**Allowed turns.** Not every pair of edges that meet at a junction can be driven in sequence:
-SUMO forbids turns that OSM restricts, that no lane connects, and (with ``--no-turnarounds``)
-U-turns. A route handed to SUMO must use only transitions the net's connections allow, so the
-network keeps them as CSR arrays: the allowed next edges of edge ``a`` are
-``conn_to[conn_indptr[a]:conn_indptr[a + 1]]``, sorted and unique (``successors(a)``,
-``allows_turn(a, b)``).
-
-* Loaded from a net (``from_net_xml``), a transition a→b is allowed when at least one SUMO
-  connection joins a lane of *a* to a lane of *b* and the connection and both lanes allow the
-  ``passenger`` class (sumolib's own rule in ``Net.getReachable``). Transitions to or from edges
-  the network leaves out (internal, non-passenger) are dropped.
-* Built by hand (tests, synthetic nets) without connections, the default is
-  :func:`default_connections`: every edge leaving the end junction is allowed except the ones
-  going straight back to the start junction (a U-turn). Pass ``conn_indptr``/``conn_to`` (see
-  :func:`connections_csr`) or use :meth:`RoadNetwork.with_connections` to say otherwise.
-
-Connections are topology, so they are part of the fingerprint.
-
-**Junction crossing time** (``junction_crossing_s``, per edge). SUMO's edge lengths stop at the
-junction; a vehicle then drives the junction's internal lanes, at the lower speed SUMO sets on them
-for the turn's radius. Following the routed vehicles on the LuST crop put 13.5 s of a 128 s trip
-inside junctions, and the route planner's times left it out. So each edge carries the free-flow
-seconds of crossing the junction at its end: for every passenger connection leaving the edge, the
-length / speed of its chain of internal lanes (``via``), averaged over the connections. A route
-pays it at every edge but its last (arriving crosses no junction), in its ideal time as in its
-actual time. Networks built by hand have none (zeros) unless they pass it. It is a static
-attribute, so it is part of the fingerprint.
+Loaded with sumolib, no libsumo; ids are SUMO's and array indices follow the sorted ids, so the same
+net always gives the same indices. An edge is *curved* when its summed heading change exceeds
+``CURVE_TURN_DEG`` or its sinuosity ``CURVE_SINUOSITY``, and *complex* when its end junction is in a
+roundabout or has ``COMPLEX_MIN_LEGS`` legs. Allowed turns are CSR arrays: the next edges of ``a``
+are ``conn_to[conn_indptr[a]:conn_indptr[a + 1]]`` (passenger connections; for nets built by hand,
+:func:`default_connections`: no U-turns). ``junction_crossing_s`` holds the free-flow seconds on the
+internal lanes of the junction at each edge's end. Connections and crossing times are part of the
+fingerprint.
+Design notes: docs/architecture.md#models-network
 """
 
 from __future__ import annotations
@@ -72,7 +34,7 @@ _MIN_SEGMENT_M = 1.0
 
 
 def classify_road_type(shape: np.ndarray) -> int:
-    """Straight or curved, from an (n, 2) polyline, by the rule in the module docstring."""
+    """Straight or curved, from an (n, 2) polyline, by the rule in docs/architecture.md#models-network."""
     if len(shape) < 3:
         return ROAD_STRAIGHT
     seg = np.diff(shape, axis=0)

@@ -1,94 +1,15 @@
 """K candidate paths between two junctions, by current travel time, that really differ.
 
-The DQN chooses among K candidate routes (the paper's action space, K=4), so every query must
-return K paths quickly, the fastest among them, and the others must be genuine alternatives
-rather than the fastest path with one block swapped.
+The DQN chooses among K of them (K=4): the fastest allowed path (exact, even where it loops) and
+genuine alternatives (via-edge plateaus on the edge-based graph, then a penalty pass). Edge cost,
+summed over a path as its Ta (no junction on its last edge; ``eta_s`` is :func:`timed_route`):
 
-**Cost model** (:func:`edge_costs`). Driving edge *e* now costs the snapshot's travel time
-(length / mean speed, averaged by ``models.travel_time``) plus crossing the junction at its end:
-the expected signal wait and the time on the junction's internal lanes (:func:`junction_costs`):
-
-    cost(e) = travel(e) + junction(e)
+    cost(e) = travel(e) + junction(e),   junction(e) = wait(e) + crossing(e)
     travel(e) = min(travel_time(e), length(e) / QUEUE_DISCHARGE_SPEED_MPS)
-    junction(e) = wait(e) + crossing(e)
-    wait(e) = time_to_green(e)  if e is signalised and its light is not green (red or yellow)
-            = MAX_SIGNAL_WAIT_S if so, and the light will never turn green (time_to_green +inf)
-            = 0                 otherwise
-    crossing(e) = RoadNetwork.junction_crossing_s[e]   (free-flow seconds on the internal lanes)
+    wait(e) = time_to_green(e) at a light not green (MAX_SIGNAL_WAIT_S if never green), else 0
+    crossing(e) = RoadNetwork.junction_crossing_s[e]
 
-The cap on travel(e) matters on queued edges: SUMO reports length / mean speed, which grows
-without bound while the vehicles on an edge stand still at a red light (we saw 10^5 s), although
-the queue will discharge within a signal cycle. ``QUEUE_DISCHARGE_SPEED_MPS`` (1 m/s, a slow
-stop-and-go crawl) bounds it; the red light itself is charged separately by wait(e). A path's
-``actual_time`` (Ta, the reward's time term, what the bundles were trained on) is this cost.
-
-**Load charge** (``CandidateSettings.load_charge_s``, off by default): a planner that routes much
-of the traffic may add :func:`load_charge` to cost(e), seconds per lane for each running vehicle
-still to drive e, so that it spreads its vehicles instead of sending each after the last.
-
-**ETA** (:func:`timed_route`): what a driver is told, ``eta_s``, walks the path in time instead:
-each edge's run to its stop line (on a signalised edge at most free flow ×
-``SIGNALISED_RUN_FACTOR``: the averaged travel time there includes standing at red), then the wait
-of the green window the vehicle reaches (:func:`wait_for_green`, from the snapshot's
-``time_to_red``, ``green_time`` and ``cycle_time``), not the one the light shows now, then the
-queue ahead discharging (``QUEUE_HEADWAY_S`` per vehicle per lane). It predicts the trip better,
-but ranking routes by it routed worse in the closed loop (it underrates jammed signalised edges),
-so the searches and the ranking keep the cost above (docs/eta.md gives both measurements).
-
-This is the paper's Fig. 3 behaviour: a light that will stay red for another 120 s makes a
-detour faster. The junction is charged when the vehicle crosses it at the edge's end, so a path
-does not pay it on its last edge: arriving at the destination crosses no junction. The
-search honours that exactly (see the weights q below), so the fastest candidate's
-``actual_time`` is the true minimum of this model over the routes SUMO allows.
-
-**Ideal time** Ti sums length / speed limit over the path, plus the free-flow crossing of each
-junction it passes, and **actual time** Ta sums the cost above, as the paper's reward needs (Ti has
-no signal wait and no traffic). A *request's* ideal time
-(``CandidateGenerator.ideal_time``) is the least such Ti over every allowed route between its two
-junctions: the reward compares each candidate's Ta with it, so that all candidates of a request
-are measured against the same best case.
-
-**Allowed turns.** SUMO forbids some turns (OSM turn restrictions, lanes that do not connect,
-U-turns), and a vehicle cannot drive a route that makes one. So the search runs on the
-*edge-based* graph: a node per edge, an arc a→b per transition the network allows
-(``RoadNetwork.conn_indptr``/``conn_to``, used as the forward CSR as they are). Per query each
-edge gets a weight q(e): cost(e), except travel_time(e) for the edges into the destination, which
-the trip leaves at the destination without crossing its junction. The forward search charges an
-arc a→b with q(a), the edge being left, so that it can start from *every* edge leaving the source
-at distance 0 (a multi-source Dijkstra, ``min_only``): d_s(e) is the cost of everything before e,
-and the fastest arrival is the least d_s(e) + q(e) over the edges e into the destination. The
-backward search mirrors it (arc a→b charged q(b), started from every edge into the
-destination), so d_t(e) is the cost of everything after e and d_s(e) + q(e) + d_t(e) is the
-fastest allowed path through e.
-
-**Alternatives: via-edge method with plateaus** (Abraham et al., "Alternative routes in road
-networks", 2013; the method behind OSRM's alternatives), on the edge-based graph. The two
-searches above give, for every edge e, the fastest allowed path s→e→t. Edges whose two tree
-paths run along the same arcs form a *plateau* and yield the same s→e→t path, so the search
-keeps one via-edge per plateau, ranks them by cost, and accepts a path when
-
-* it is simple (no junction twice: the two tree halves may cross),
-* its cost is at most (1 + ``max_stretch``) times the fastest, and
-* it shares at most ``max_overlap`` of its length with every path accepted before it
-  (:func:`shared_length_fraction`, measured against the shorter of the two).
-
-When the via-edges do not give K such paths, a **penalty** pass re-runs Dijkstra with the edges
-of every path found so far made ``1 + penalty_factor`` times dearer, and submits each new path to
-the same three tests. Both searches are vectorised with numpy and scipy.sparse.csgraph; Python
-loops only walk the few paths that are examined. Before walking any, the length every via-path
-shares with the fastest path is computed exactly for all via-edges at once (pointer jumping on
-both trees), so hopeless via-edges cost nothing.
-
-**The fastest path is exact, even when it loops.** Where a forbidden turn can only be made up
-for by driving round a block, the fastest allowed path crosses one junction twice. It is still
-returned as candidate 0 (it is the true optimum and SUMO drives it); only the alternatives must
-be simple. No candidate repeats an edge.
-
-Small or sparse networks may hold fewer than K paths that pass the tests; a query then returns
-the ones that exist (at least the fastest), never duplicates.
-
-Parallel edges (two roads joining the same two junctions; 134 on the full LuST map) are distinct
-nodes of the edge-based graph, so each parallel road can be a candidate of its own.
+Design notes: docs/architecture.md#models-paths
 """
 
 from __future__ import annotations
@@ -374,7 +295,7 @@ class CandidateGenerator:
     """Candidate paths on one road network; build once, query with any snapshot of that network.
 
     The constructor builds the edge-based search graph's structure (forward and reversed CSR over
-    the allowed turns; module docstring) so that a query only fills in arc weights and runs two
+    the allowed turns; docs/architecture.md#models-paths) so that a query only fills in arc weights and runs two
     Dijkstras.
     """
 

@@ -1,35 +1,15 @@
 """Road environment vectors h and driver preference vectors p (paper Sec. IV-B).
 
-Every edge at time t has a road environment vector h = (road type ζ, lanes ψ, complexity ν,
-traffic κ(t)); a driver preference vector p names the preferred value of each of those four
-attributes plus the attributes the driver *prioritises* (those that must match).
+Every edge at time t has h = (road type ζ, lanes ψ, complexity ν, traffic κ(t)); p names the
+preferred value of each attribute plus the attributes the driver *prioritises* (those that must
+match). Vocabularies (a value's code is its position): road_type straight/curved, lanes
+one/two/three (three or more), complexity simple/complex, traffic low/high (high from
+``TRAFFIC_HIGH_OCCUPANCY``). Each attribute is one-hot encoded, so the weighted cosine is the
+weighted share of matching attributes, w_a = ``PRIORITY_WEIGHT`` if prioritised, else ``BASE_WEIGHT``:
 
-Vocabularies (the code of a value is its position in its tuple):
+    S_c = Σ_a w_a · [p_a = h_a] / Σ_a w_a
 
-* ``road_type``: ``straight``, ``curved`` (``RoadNetwork.road_type``: ROAD_STRAIGHT=0, ROAD_CURVED=1)
-* ``lanes``: ``one``, ``two``, ``three`` (three or more lanes count as ``three``)
-* ``complexity``: ``simple``, ``complex`` (``RoadNetwork.complexity``: JUNCTION_SIMPLE=0, JUNCTION_COMPLEX=1)
-* ``traffic``: ``low``, ``high`` (``high`` when the edge's occupancy is at least
-  ``TRAFFIC_HIGH_OCCUPANCY``)
-
-**Encoding for the cosine.** Each attribute is one-hot encoded over its vocabulary and the four
-blocks are concatenated (2 + 3 + 2 + 2 = 9 numbers). The weighted cosine gives every element of
-an attribute's block that attribute's weight. For two one-hot vectors this makes the cosine
-exactly the weighted share of matching attributes,
-
-    S_c = Σ_a w_a · [p_a = h_a] / Σ_a w_a,
-
-which lies in [0, 1] and means what the paper wants: how much of the road looks like what the
-driver prefers. An ordinal encoding (codes 0, 1, 2 as numbers) would make the cosine meaningless:
-``straight`` would be a zero component that never counts, and one lane vs two lanes would differ
-only in magnitude, which the cosine ignores. One-hot treats ``two`` and ``three`` lanes as
-different values rather than near ones, matching the paper's exact-match priority test.
-
-**Weights.** An attribute the driver prioritises weighs ``PRIORITY_WEIGHT`` (2.0); the others weigh
-``BASE_WEIGHT`` (1.0). With the paper's priorities (road type, lanes) a road that matches both
-prioritised attributes but neither other one scores S_c = 4/6 ≈ 0.67, while one that matches only
-the two unprioritised ones scores 2/6 ≈ 0.33: the priorities dominate, as the paper intends,
-without making the other two irrelevant.
+Design notes: docs/architecture.md#models-preferences
 """
 
 from __future__ import annotations

@@ -1,78 +1,14 @@
 """Driver profiles: the preference vector p from a history, by one of two named methods.
 
-``ProfilingConfig.method`` picks the answer: ``"route-choice"`` (the default) fits the weights of a
-path-size logit to the routes the driver chose against their alternatives (models/route_choice.py,
-docs/trajectories.md §4b); ``"normal-share"`` is the paper's rule, below, and always runs too: its
-answer is kept beside the other in ``DriverProfile.baseline``, and its counts serve the live
-behaviour estimator. Both come out of :func:`profile_driver`, which the CLI and the service's
-trajectory upload call (through :func:`profile_trajectory_file`).
-
-**The paper's rule (normal-driving shares)**: the preference vector from labelled edge traversals.
-
-Each traversal is joined with the edge's road environment vector h at that time: road type,
-lanes and complexity from the network, and traffic (low/high) from occupancy. Traffic comes from,
-in order of precedence:
-
-1. a ``traffic`` lookup ``(edge indices, timestamps) -> classes``, e.g. an :class:`OccupancyLog`
-   of the occupancy the simulation (or the live bridge) recorded, evaluated when the driver
-   entered the edge;
-2. the records' optional ``occupancy`` column at the traversal's first sample, with
-   ``preferences.TRAFFIC_HIGH_OCCUPANCY`` as the low/high boundary;
-3. otherwise traffic is unknown for that traversal and the traversal does not count towards the
-   traffic attribute (the other three still use it).
-
-**Traffic is the condition the driver entered.** ``ProfilingConfig.traffic_at = "entry"`` (the
-default) classes a traversal's traffic by the occupancy as the driver turned onto the edge, not
-by its mean over the traversal (``"mean"``, the lookup then at the traversal's mid time). The
-entry value is measured before the behaviour it is meant to explain; the mean is partly its
-outcome: a driver's own speed sets how long they stay and so how much of the queue forming ahead
-or behind them the mean takes in, and their own car is in it. The synthetic drivers of
-simulator_bridge/drivers.py pick their mode from the entry occupancy too, so the benchmark
-favours this choice by construction; the reason to keep it is the one above, which holds for
-real drivers as well.
-
-**Evidence.** Only *informative* traversals count: at least ``min_traversal_samples`` samples,
-and free movement on at least ``BehaviourThresholds.min_free_share`` of them (see
-models/behaviour.py). A constrained (queued) traversal is left out whatever its label, the
-aggressive ones included: the choice of what to count then depends only on the traffic the
-driver met, never on how they drove, so it cannot shift one value's normal share against
-another's. Keeping the aggressive ones while dropping the normal ones would bias every congested
-value towards "aggressive" instead, the mirror image of the bias dropping them removes.
-
-**Rule.** For every attribute and value, count the traversals with that value (n) and the normal
-ones among them (k). The preferred value is the one whose share of normal traversals k/n has the
-highest Wilson lower bound (95 %). Using the share rather than the raw count of normal traversals
-normalises by exposure: a value that is driven a lot, but aggressively, must not win merely
-because it is common on the map. Using the Wilson lower bound rather than k/n itself weights by
-evidence: 3 normal of 3 does not beat 90 of 100.
-
-**Traffic is compared within map strata.** Traffic is the one attribute that changes on the same
-edge over time, and its exposure is both rare and tied to the map: high traffic gathers on a few
-arterial (straight, multi-lane, signalised) roads. Its marginal shares therefore mix the traffic
-effect with the map attributes' effects: a driver at ease on three-lane roads looks at ease in
-high traffic, because that is where high traffic is. For the attributes in
-``ProfilingConfig.stratified_attributes`` (traffic by default) the comparison of two values is made
-within each stratum of the *map* attributes (road type x lanes x complexity, up to 12 strata),
-where the map is held fixed, and the per-stratum differences of normal share are pooled with
-inverse-variance weights (the fixed-effect estimate of meta-analysis, the continuous cousin of
-Mantel-Haenszel): ``d = sum(w_s d_s) / sum(w_s)``, ``w_s = 1 / var_s``, standard error
-``1 / sqrt(sum(w_s))``, with each cell's share and variance from its Beta(k+1, n-k+1) posterior
-(see :func:`stratified_greater_probability`). Only strata where both values have at least
-``min_stratum_traversals`` traversals count. The preferred value is the one most probably ahead
-of every other (for a binary attribute: the side the pooled difference falls on), and the
-confidence is that probability. The map attributes keep the marginal rule: they never vary on an
-edge, and on a small map (the default one has curved roads with one lane only) the strata that
-hold two of their values with the other attributes fixed are too thin to compare.
-
-**Confidence** is the posterior probability that the preferred value's normal share really is
-above every other value's (Beta(k+1, n-k+1) posteriors, normal approximation), the least of
-those pairwise probabilities. An attribute is ``"unknown"`` when fewer than ``min_traversals``
-traversals carry it, when fewer than two of its values have ``min_value_traversals`` each (there
-is nothing to compare), or when the confidence is below ``min_confidence``.
-
-**Priorities** (the attributes that must match, for the model selection) are the known
-attributes whose normal share drops by at least ``priority_min_margin`` when the value differs,
-strongest first.
+``ProfilingConfig.method``: ``"route-choice"`` (the default) fits a path-size logit to the routes
+the driver chose against their alternatives (models/route_choice.py); ``"normal-share"``, the
+paper's rule, always runs too (``DriverProfile.baseline``; its counts feed the live behaviour
+estimator). Both come out of :func:`profile_driver`, which the CLI and the trajectory upload call.
+The normal-share rule joins each informative traversal with its edge's h (traffic as the driver
+entered the edge) and prefers, per attribute, the value whose normal share k/n has the highest
+Wilson lower bound (traffic compared within map strata); the confidence is the posterior
+probability that it leads every other value.
+Design notes: docs/architecture.md#models-profiling
 """
 
 from __future__ import annotations
@@ -122,16 +58,16 @@ class ProfilingConfig:
     min_traversal_samples: int = 5
     """Traversals with fewer samples (e.g. clipping a junction corner) are not counted at all."""
     count_constrained: bool = False
-    """Count constrained (queued) traversals as evidence too; off by default (module docstring)."""
+    """Count constrained (queued) traversals as evidence too; off by default (docs/architecture.md#models-profiling)."""
     priority_min_margin: float = 0.25
     """An attribute is a priority when its preferred value's normal share leads the next by this much."""
     traffic_high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY
     """Occupancy (0-1) from which the records' own occupancy column counts as high traffic."""
     traffic_at: str = "entry"
     """When a traversal's traffic is read: "entry" (first sample / start time) or "mean" (mean over
-    the samples / mid time); module docstring."""
+    the samples / mid time); docs/architecture.md#models-profiling."""
     stratified_attributes: tuple[str, ...] = ("traffic",)
-    """Attributes whose values are compared within strata of the map attributes (module docstring);
+    """Attributes whose values are compared within strata of the map attributes (docs/architecture.md#models-profiling);
     empty: every attribute uses the marginal rule."""
     min_stratum_traversals: int = 3
     """A map stratum counts for a stratified comparison when both values have this many traversals in it."""
@@ -427,7 +363,7 @@ def _stratified_choice(attribute_codes: np.ndarray, col: int, normal: np.ndarray
 
 
 def identify_preferences(attribute_codes: np.ndarray, aggressive: np.ndarray, config: ProfilingConfig = ProfilingConfig()) -> DriverProfile:
-    """The rule of the module docstring on (T, 4) attribute codes and (T,) aggressive labels."""
+    """The normal-share rule (docs/architecture.md#models-profiling) on (T, 4) attribute codes and (T,) aggressive labels."""
     attribute_codes = np.asarray(attribute_codes)
     normal = ~np.asarray(aggressive, dtype=bool)
     preferences: dict[str, str] = {}

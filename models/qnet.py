@@ -1,29 +1,14 @@
 """The GIN-E Q-network: one Q-value per candidate path of a route request (paper Sec. IV-C).
 
-Architecture, for a graph of N junctions and E roads and K candidates:
-
-1. ``h0 = ReLU(Linear(node_x))``.
-2. L layers of ``torch_geometric.nn.GINEConv`` over *arcs*: every road u→v gives a forward arc
-   u→v and a reverse arc v→u, so a junction hears about the roads leaving it (what lies ahead of a
-   driver) as well as those arriving. An arc's features are the road's ``edge_attr`` plus the
-   candidate's ``selected`` indicator and a ``reverse`` flag. ``h_l = ReLU(GINEConv_l(h_{l-1}))``.
-3. Readout per candidate: the mean of h_L over all junctions, and the mean and scaled sum over the
-   candidate's roads of ``ReLU(Linear([h_L[u], h_L[v], edge_attr]))`` (the sum carries additive
-   quantities such as total travel time; the mean carries the typical road).
-4. An MLP maps the concatenated readout, with the candidate's own features (``candidate_x``: its
-   time excess over the request's ideal time and the like, ``models.features.CANDIDATE_FEATURES``),
-   to the Q-value. With ``q_adds_immediate_reward`` the Q-value is the candidate's immediate
-   reward r(s, a) (a column of ``candidate_x``) plus the MLP's output: Q(s, a) = r(s, a) + γ E[V(s')]
-   by Bellman's equation, and r(s, a) is known exactly when the request is scored (the reward is
-   computed from the same snapshot), so the network learns only what comes after it. The MLP's
-   last layer starts at zero, so an untrained network ranks candidates as greedy best-of-K does.
-
-``forward`` scores the K candidates as one batch of K graph copies that differ only in the
-``selected`` column. ``score_incremental`` gives the same numbers by recomputing only what a
-candidate changes: node embeddings at layer l can differ from the unmarked graph's only within
-l hops of the candidate's junctions (including the source and destination, whose request flags are
-the other difference), so one ``base_pass`` per snapshot plus K small neighbourhood passes replaces
-K full passes, and the graph mean is corrected by the changed nodes only.
+Junction embeddings go through L ``GINEConv`` layers over the forward and reverse arc of every road
+(arc features: ``edge_attr``, ``selected``, ``reverse``); a readout per candidate (the graph mean,
+and the mean and scaled sum over the candidate's roads) and the candidate's own features
+(``candidate_x``) feed an MLP. With ``q_adds_immediate_reward``, Q(s, a) = r(s, a) + the MLP's
+output, so the network learns only what follows; the MLP's last layer starts at zero (an untrained
+network ranks as greedy best-of-K). ``forward`` scores the K candidates as one batch;
+``score_incremental`` gives the same numbers from one ``base_pass`` per snapshot plus each
+candidate's L-hop neighbourhood.
+Design notes: docs/architecture.md#models-qnet
 """
 
 from __future__ import annotations

@@ -1,23 +1,15 @@
 """Preferences from revealed route choice: a path-size logit over route attributes, fitted per driver.
 
-Every trip of a history is a choice: the route driven against the alternatives the driver had
-from the same first edge to the same last edge (the K candidates of ``models.paths`` under
-free-flow and under that time's travel times, plus the driven route when it is not among them).
-A route's utility is
+Each trip is a choice between the route driven and the alternatives from the same first to the same
+last edge (``models.paths`` candidates at free flow and at that time's travel times). Utility:
 
     V = b_time * (-log(F / F_min)) + b_delay * (-(log(T / F) - min log(T / F)))
         + b_ps * log(PS) + sum over attribute values v of b_v * share_v
 
-with F the route's free-flow time, T its travel time under that time's traffic (the minimum taken
-over the choice set), PS the path size of Ben-Akiva & Bierlaire (overlap correction) and share_v
-the share of the route's free-flow time on edges with value v of an attribute (the first value of
-each attribute is the reference, b = 0). Free-flow time and congestion delay have weights of
-their own: drivers differ in how much they know of, and avoid, the traffic of the moment.
-The weights are fitted by maximum likelihood with a small ridge term (multinomial logit). A
-value's weight divided by b_time is the log-time the driver trades for driving the whole route
-on it (its *willingness*). Confidence comes from a bootstrap over trips and the fit's covariance,
-"no preference" from an equivalence bound on the willingness. The design argument is in
-docs/trajectories.md §4b.
+F free-flow time, T travel time, PS the path size, share_v the share of free-flow time on value v
+(the first value of each attribute is the reference). Fitted by maximum likelihood with a small
+ridge term; b_v / b_time is the value's willingness.
+Design notes: docs/architecture.md#models-route-choice
 """
 
 from __future__ import annotations

@@ -1,44 +1,15 @@
 """Edge travel times averaged over the last signal cycles, for planning on a live snapshot.
 
-A snapshot's ``travel_time`` is SUMO's last-step value: length / the mean speed of the vehicles on
-the edge at that instant. Near a traffic light it swings over each cycle: while the light is red
-the queue stands still and the edge looks nearly impassable; a few seconds after green it looks
-free. A vehicle routed now reaches that edge later, at some other point of the cycle, so the
-instantaneous value is the wrong estimate for it, and choosing the candidate whose edges happen
-to look free *now* is a winner's curse: on the shipped evaluation the routes chosen on
-instantaneous times took 1.33 times their estimate, and the shortest routes 0.80-0.88 times
-(docs/results/default/evaluation, before this module).
+SUMO's last-step travel time swings over each signal cycle, and a vehicle routed now reaches the
+edge at another point of it, so ``TravelTimeSmoother`` replaces it with length / an exponential
+average over simulated time of the speed the edge's vehicles drove (empty edges relax to free flow):
 
-``TravelTimeSmoother`` keeps, per edge, an exponential moving average over simulated time of the
-speed that the vehicles on the edge drove (SUMO's rerouting device averages speeds the same way; its
-default window is 180 one-second steps) and replaces ``travel_time`` with length / averaged speed.
+    α = 1 − exp(−Δt / τ);  S ← S + α · (n + ε − S);  D ← D + α · (n · v + ε · v_limit − D)
+    travel_time = length / max(D / S, QUEUE_DISCHARGE_SPEED_MPS)   (n vehicles at mean speed v)
 
-**Weighted by the vehicles on the edge.** SUMO reports an empty edge's mean speed as its speed
-limit. Averaging that as if it were a measurement pulls every road that is empty now and then back
-to free flow, most of all the short roads of roundabouts and junction approaches, which a vehicle
-crosses in a few seconds: on the LuST crop, the fastest routes' roads took 110 s against the 72 s
-planned on them (a libsumo script following the routed vehicles, the README's evaluation). So the
-average is of vehicle-seconds, with a small prior of ``FREE_FLOW_PRIOR_VEHICLES`` vehicles at the
-speed limit that only an empty edge notices:
-
-    α = 1 − exp(−Δt / τ)                       Δt: simulated seconds since the previous snapshot
-    S ← S + α · (n + ε − S)                     n: vehicles on the edge now, ε: the prior
-    D ← D + α · (n · v + ε · v_limit − D)       v: their mean speed
-    v̄ = D / S,  travel_time = length / max(v̄, QUEUE_DISCHARGE_SPEED_MPS)
-
-An edge that vehicles use keeps what they measured; one left empty relaxes to its speed limit
-over a few τ, as the vehicles' weight fades below the prior's.
-
-Weighting by Δt makes the average independent of how often snapshots arrive (every simulated
-second for the service's bus follower, every request interval for the training environment) and
-robust to skipped ones. Everything else in the snapshot (occupancy, counts, signal state and time
-to green) stays instantaneous: those are facts about now, and the signal waits are charged from
-the live ``time_to_green`` (``models.paths.edge_costs``).
-
-The first snapshot, and the first after simulated time went backwards (a reloaded simulation),
-starts the average at its own speeds. A snapshot with a value the planner cannot use (``Snapshot.check_values``:
-a NaN or infinite speed, count or time) is refused (``SnapshotFormatError``) before it touches the average, which
-carries on with the next one.
+ε is ``FREE_FLOW_PRIOR_VEHICLES``. Everything else in a snapshot stays instantaneous; a snapshot
+that fails ``Snapshot.check_values`` is refused (``SnapshotFormatError``) before it touches the
+average. Design notes: docs/architecture.md#models-travel-time
 """
 
 from __future__ import annotations

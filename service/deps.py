@@ -1,20 +1,13 @@
 """Dependency providers: what a request handler may use, as ``Annotated`` aliases.
 
 Everything lives in one ``Resources`` object made in the app's lifespan (``app.state.resources``);
-each provider (``get_trips``, ``get_planner``, ...) hands out one part of it, and a handler takes
-the parts it uses (``trips: TripsDep, planner: PlannerDep``). A test swaps a part for every handler
-that takes it with ``app.dependency_overrides[get_trips] = ...``. An override reaches only what a
-handler gets through its parameters: the per-worker runtimes (``VehicleRuntime`` behind telemetry
-and its re-plans, ``JobRunner`` behind background profiling), the WebSocket handler and the
-background tasks read the bundle itself, and the registry watcher keeps the registry it was made
-with.
-
-**Auth.** A key arrives as ``Authorization: Bearer KEY`` or ``X-API-Key: KEY`` (streams may also
-pass ``?api_key=KEY``, since browsers cannot set headers on a WebSocket or EventSource). It is
-compared with *every* configured key by ``hmac.compare_digest`` over SHA-256 digests, so neither
-the position of the matching key nor the length of a wrong one shows in the timing. No key gives
-401, a key of the wrong role 403. With no key configured at all, anonymous requests from loopback
-clients are served as an operator (``Settings.anonymous_loopback``) and everyone else gets 401.
+each provider (``get_trips``, ``get_planner``, ...) hands out one part, and a test swaps a part with
+``app.dependency_overrides[get_trips] = ...`` (it reaches only what handlers get through their
+parameters). Auth: a key arrives as ``Authorization: Bearer KEY``, ``X-API-Key: KEY`` or, for
+streams, ``?api_key=KEY``, and is compared with every configured key by ``hmac.compare_digest``
+over SHA-256 digests. No key gives 401, a key of the wrong role 403; with no key configured,
+loopback clients are served as an operator (``Settings.anonymous_loopback``), others get 401.
+Design notes: docs/architecture.md#service-deps
 """
 
 from __future__ import annotations

@@ -1,21 +1,12 @@
 """The live road state a worker plans on: the newest snapshot, held in memory.
 
-``LiveState`` is read on every request without any I/O. Background threads feed it:
-
-* ``BusFollower`` reads a state bus subscription (a ``MemoryStateBus`` in embedded mode, a
-  ``RedisStateBus`` on an edge node) and hands each snapshot to ``LiveState.publish``. When Redis
-  stops answering it marks the state unreachable (so routes say ``stale``) and keeps retrying; the
-  last snapshot stays in use meanwhile.
-* In embedded mode ``service.bridge_process.SupervisedBridge`` runs SUMO in a child process and
-  publishes its snapshots to an in-memory bus, which a ``BusFollower`` reads. The bridge is paced
-  to ``speed`` simulated seconds per wall second (the pacing of ``edgeroute bridge --realtime-factor``).
-
-Each published snapshot passes through a ``TravelTimeSmoother`` before it is held: requests plan
-on travel times averaged over the last signal cycles (``models.travel_time``), as the models were
-trained. ``latest`` and ``snapshot()`` return that smoothed snapshot.
-
-With no snapshot at all (no bridge, or none published yet) ``snapshot()`` is the network at free
-flow and the state counts as stale.
+``LiveState`` is read on every request without any I/O. A ``BusFollower`` thread feeds it from a
+state bus (a ``MemoryStateBus`` fed by ``service.bridge_process.SupervisedBridge`` in embedded mode,
+a ``RedisStateBus`` on an edge node); while Redis does not answer, the state is marked unreachable
+(routes say ``stale``) and the last snapshot stays in use. Each snapshot passes through a
+``TravelTimeSmoother`` first, so ``latest`` and ``snapshot()`` are smoothed, as the models were
+trained. With no snapshot yet, ``snapshot()`` is the network at free flow and the state is stale.
+Design notes: docs/architecture.md#service-live-state
 """
 
 from __future__ import annotations

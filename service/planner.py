@@ -1,43 +1,14 @@
 """Route planning for one request: choose a model, generate candidates, score them, build the answer.
 
-The request path holds no I/O: the caller passes the latest snapshot (kept in memory by
-``service.live_state``) and the active models (an immutable ``ModelSet`` that the registry watcher
-swaps in whole). Everything here is safe to call from several threads at once (FastAPI runs sync
-handlers in a thread pool).
-
-**Model selection** (``ModelSet.select``). The driver's preference vector p is compared with each
-active preference bundle's attribute vector h_v by ``models.preferences.preference_similarity``
-(the driver's weighted cosine, i.e. the weighted share of matching attributes). The most similar
-bundle serves the request (the first one on ties, as ``most_similar``) if its similarity is at
-least the threshold; otherwise, or when the driver has no usable preference, the generic bundle
-serves it. When the generic bundle is needed and none is active, ``NoActiveModelError`` is raised
-rather than serving a preference model that the driver does not fit.
-
-**Incremental scoring.** The GIN-E Q-network's ``base_pass`` depends only on the snapshot (the
-request's source/destination flags are cleared; see models/features.py), so the planner keeps one
-base pass per model, for the newest snapshot it has seen, and each request runs only
-``score_incremental`` over its candidates' neighbourhoods. The cache holds one entry per model ref
-(at most ``MAX_CACHED_MODELS``, least recently used dropped first) and is guarded by a lock; base
-passes are computed outside the lock, so two threads meeting a new snapshot may both compute it,
-and the newer snapshot (by publish time) wins. ``Planner(incremental=False)`` scores with the full
-batched ``forward`` instead (bench/planner.py compares the two: the incremental pass is about 5x
-faster on the full LuST map, and about 1 ms slower on 50-junction networks, where its bookkeeping
-outweighs the small full pass).
-
-**Re-plans from the vehicle's current edge** (``start_edge``). The route must begin with that edge
-and continue along a turn the network allows from it (``RoadNetwork.successors``).
-``CandidateGenerator`` answers junction-to-junction queries only, so the continuation is found in
-two parts: the exact fastest continuation is one Dijkstra on the edge-based graph (arc a→b costs
-a's time, as in models/paths.py) rooted at the start edge; alternatives are the generator's
-candidates from the start edge's end junction that make an allowed first turn and do not drive the
-start edge again, kept while they stay distinct from the ones accepted before them (the
-generator's ``max_overlap`` rule). When the destination is the start edge's end, the route is just
-``[start_edge]``.
-
-**Geometry.** The route's edge shapes are concatenated (consecutive duplicate points dropped) and
-converted with ``RoadNetwork.xy_to_lonlat``. A network without a geo-reference cannot give lon/lat:
-the geometry is then the net's (x, y) metres and ``RoutePlan.geometry_crs`` says ``"xy"`` instead
-of ``"lonlat"``, so a client never mistakes metres for degrees.
+No I/O on the request path: the caller passes the latest snapshot and the active ``ModelSet``
+(immutable, swapped in whole); everything here is safe to call from several threads at once. Model
+selection: the active preference bundle whose attribute vector is most similar to the driver's p
+(``preference_similarity``; the first on ties) serves if the similarity reaches the threshold,
+else the generic bundle (``NoActiveModelError`` when none is active). Scoring runs
+``score_incremental`` on a cached ``base_pass`` per model and snapshot (``incremental=False``: the
+full ``forward``). Re-plans from ``start_edge``: the exact fastest continuation is one Dijkstra on
+the edge-based graph, the alternatives come from the start edge's end junction and turn legally.
+Design notes: docs/architecture.md#service-planner
 """
 
 from __future__ import annotations

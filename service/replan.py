@@ -1,44 +1,15 @@
 """Re-plan triggers: pure checks of a vehicle's trip against its telemetry and the live state.
 
-The service checks them on every telemetry message and on every new snapshot; a check that fires
-makes the service plan again from the vehicle's current edge (``Planner.plan_from_edge``) and push
-the plan with the reason (``ReplanReason``). No I/O here: the caller passes the stored trip, the
-snapshot it holds in memory, and the driver's stored profile.
+Checked on every telemetry message and new snapshot; one that fires makes the service plan again
+from the vehicle's current edge (``Planner.plan_from_edge``) and push it with a ``ReplanReason``.
 
-A trip is the mapping the service stores per vehicle (``TripStore``); these checks read
-``"edges"`` (SUMO edge ids of the planned route, in driving order) and, when present,
-``"edge_times"`` (``RoutePlan.edge_times``: the seconds each edge cost when the route was planned).
-
-**Deviation** (``deviated``): the vehicle reports an edge that is not on its planned route.
-Junction interiors (SUMO's internal edges, ids starting with ``":"``) are between two route edges,
-not off the route, and an unknown position (None) is no evidence of a deviation.
-
-**ETA** (``eta_degraded``): the remaining route is the trip's edges from the vehicle's current
-edge on (``remaining_edges``). Its ETA is those edges walked in time on the live state (``models.paths.timed_route``,
-as a candidate's ``eta_s``; the walk starts at the snapshot's time from the start of the current
-edge, so it ignores how far along it the vehicle is and how old the snapshot is), and its ideal time the free-flow time of
-the same edges and junctions (``models.paths.free_flow_route_time``). It is degraded
-when
-
-    ETA > ideal × (1 + margin)   and   ETA > planned ETA × (1 + margin)
-
-where the planned ETA is what the same remaining edges cost when the route was planned (the sum of
-their ``edge_times``). The second condition prevents re-plan storms: on a road network that is
-simply congested, a fresh plan is already as good as it gets and is slower than free flow by more
-than the margin, so the first condition alone would fire again on every snapshot. Requiring the
-remaining route to have become worse than planned by the margin makes each re-plan reset the
-reference. A trip without ``edge_times`` is judged by the first condition alone.
-
-An ETA re-plan is pushed only when its route saves more than ``Settings.replan_min_gain`` of the
-remaining route's ETA on the same snapshot (``faster_enough``).
-
-**Behaviour** (``behaviour_diverges``): the live estimate (``models.behaviour.BehaviourEstimator``
-fed with the vehicle's telemetry) labels the last window aggressive, the window is long enough to
-be trusted (``ready``), and the driver's stored profile expects normal driving on the current road
-with at least ``EstimatorConfig.min_expected_normal`` probability (``diverges_from``). A driver
-without a stored profile never diverges (there is nothing to diverge from). The check reports the
-state; the caller re-plans when it turns from False to True, so that a driver who stays
-aggressive for a minute gets one re-plan, not one per telemetry sample.
+* deviation (``deviated``): the vehicle reports an edge off the trip's ``"edges"`` (junction
+  interiors, ids starting with ``":"``, and unknown positions are not deviations);
+* ETA (``eta_degraded``): the remaining edges walked in time (``models.paths.timed_route``)
+  give ETA > ideal × (1 + margin) and ETA > planned ETA × (1 + margin) (planned: summed ``edge_times``);
+* behaviour (``behaviour_diverges``): the live estimate labels a ``ready`` window aggressive where
+  the stored profile expects normal driving; the caller re-plans when it turns from False to True.
+Design notes: docs/architecture.md#service-replan
 """
 
 from __future__ import annotations
@@ -120,7 +91,7 @@ def planned_remaining_eta(trip: Mapping[str, Any], remaining: Sequence[str]) -> 
 
 
 def remaining_eta(remaining: Sequence[str] | Sequence[int], snapshot: Snapshot, network: RoadNetwork) -> tuple[float, float]:
-    """(ETA, ideal time) in seconds of the remaining edges in this snapshot (module docstring)."""
+    """(ETA, ideal time) in seconds of the remaining edges in this snapshot (docs/architecture.md#service-replan)."""
     indices = _edge_indices(remaining, network)
     check_snapshot(network, snapshot)
     eta = timed_route(network, snapshot, indices)[0]

@@ -1,19 +1,13 @@
 """Every setting of the routing service, read once from the environment (prefix ``EDGEROUTE_``).
 
-``REDIS_URL`` (no prefix, the usual name) switches the service from embedded mode (everything in
-this process, the SUMO bridge in a thread) to edge-node mode (state, profiles, bundles, trips, jobs and
-push on Redis, a separate ``edgeroute bridge`` process, any number of workers).
-
-API keys come from comma-separated lists:
-
-* ``EDGEROUTE_VEHICLE_KEYS="KEY1=driver-a,KEY2"``: a vehicle key, optionally bound to the id of
-  the driver it belongs to (``=driver-a``). A bound key may read and write only that driver's
-  profile, and its routes use that driver; an unbound key may not touch any profile.
-* ``EDGEROUTE_OPERATOR_KEYS="KEY3,KEY4"``: operators manage bundles and any driver.
-
-With no key configured at all the service allows anonymous requests from loopback clients only
-(``EDGEROUTE_ANONYMOUS_LOOPBACK``, on by default), so a newcomer can try it on their own machine
-and nobody else can.
+``REDIS_URL`` (no prefix) switches from embedded mode (stores in memory, the SUMO bridge in a child
+process the service supervises) to edge-node mode (state, stores and push on Redis, a separate
+``edgeroute bridge`` process, any number of workers). API keys are comma-separated lists:
+``EDGEROUTE_VEHICLE_KEYS="KEY1=driver-a,KEY2"`` (vehicle keys, optionally bound to a driver, whose
+profile alone a bound key may touch) and ``EDGEROUTE_OPERATOR_KEYS="KEY3,KEY4"`` (bundles and any
+driver). With no key configured, only anonymous loopback clients are allowed
+(``EDGEROUTE_ANONYMOUS_LOOPBACK``, on by default).
+Design notes: docs/architecture.md#service-settings
 """
 
 from __future__ import annotations

@@ -1,22 +1,14 @@
 """Closed-loop fleet evaluation: routed vehicles that are a share p of all trips, driving in SUMO
 against a running ``edgeroute serve``, side by side with SUMO's own rerouting and simple peers.
 
-One episode is (demand level, seed, share p, policy). Its demand is the scenario's period, scaled
-to the level, with the same trips for every policy of a seed: the trips that depart in the
-evaluation window ``[reference, reference + window_s)`` are routed with probability p (a hash of
-the seed and the trip id, so every policy routes the same trips), the others are background.
-docs/closed-loop.md gives the design and the measures.
-
-* ``model``, ``greedy``, ``fastest``, ``shortest``: a routed trip is taken out of SUMO's demand and
-  added at its departure time by a ``Fleet`` vehicle, which asks the service for its route
-  (``EDGEROUTE_ROUTE_CHOICE`` is the policy), streams telemetry and, for ``model`` and ``greedy``,
-  drives every re-plan the service pushes. ``fastest`` and ``shortest`` plan once, at departure.
-* ``sumo-rerouting``: a routed trip keeps its place in SUMO's demand and carries SUMO's rerouting
-  device (period ``rerouting_period_s``, SUMO's own edge-speed averaging), so at p = 1 every trip
-  of the window reroutes.
-
-A share of the background (``background_rerouting_share``) may carry the device too, as drivers
-with a navigation app do; it is the same for every policy.
+One episode is (demand level, seed, share p, policy). A trip departing in the window
+``[reference, reference + window_s)`` is routed when a hash of the seed and its id falls below p,
+so every policy of a seed routes the same trips. ``model``, ``greedy``, ``fastest``, ``shortest``:
+a ``Fleet`` vehicle asks the service for the route (``EDGEROUTE_ROUTE_CHOICE``); ``model`` and
+``greedy`` drive every pushed re-plan, the others plan once. ``sumo-rerouting``: the trip stays in
+SUMO's demand with its rerouting device (``rerouting_period_s``); ``background_rerouting_share``
+gives the device to background trips too. Design and measures: docs/closed-loop.md.
+Design notes: docs/architecture.md#simulator-bridge-closed-loop
 """
 
 from __future__ import annotations

@@ -1,25 +1,13 @@
 """Background traffic for a scenario: LuST's day curve scaled to the network, as formulas.
 
-How a period's demand is made:
-
-1. The LuST day curve gives the running vehicles over the whole LuST map at any time of day. A
-   smaller network gets the same *density*: the level is multiplied by the network's lane length
-   over the full map's (``scale_to_network``), then by ``DemandConfig.urban_density_factor``,
-   because a city centre carries more vehicles per lane-km than the map-wide average.
-2. Little's law turns a target number of running vehicles into an insertion rate: vehicles
-   inserted per second = running vehicles / mean trip duration (``insertion_rate``). The first
-   guess of the mean trip duration is the free-flow shortest-path time of a sample of the
-   period's own origin-destination pairs times ``DemandConfig.trip_delay_factor``. Queues make
-   the true duration depend on the load, so the build then calibrates: it simulates the period,
-   compares the running vehicles with the target and corrects the duration (``next_trip_duration``)
-   until they agree within ``calibration_tolerance``.
-3. Departures follow a Poisson process whose rate follows the curve (``departure_times``); each
-   trip starts and ends on an edge chosen by lane length, except that a share of trips enters at
-   the fringe and leaves at the fringe, the through traffic a crop of a larger city sees.
-4. duarouter routes the trips on free-flow times, so every vehicle has an explicit route.
-
-What runs SUMO (writing the trips, duarouter, the measuring runs) is in ``simulator_bridge.calibration``;
-this module only computes, and its statistics are those the measuring runs report.
+The LuST day curve's running vehicles are scaled to the network by lane length
+(``scale_to_network``) and by ``DemandConfig.urban_density_factor``; Little's law turns them into
+an insertion rate (running vehicles / mean trip duration, ``insertion_rate``), the duration being
+calibrated by simulation (``next_trip_duration``); departures are Poisson at that rate
+(``departure_times``), on edges chosen by lane length, plus a share of fringe-to-fringe through
+trips; duarouter routes them on free-flow times. What runs SUMO is in
+``simulator_bridge.calibration``; this module only computes.
+Design notes: docs/architecture.md#simulator-bridge-demand
 """
 
 from __future__ import annotations

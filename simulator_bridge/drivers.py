@@ -1,50 +1,15 @@
 """Synthetic driving histories from SUMO: drivers with a hidden preference vector.
 
-Each synthetic driver has a ground-truth preference vector p (one value per attribute of
-``models.preferences.VOCABULARY``, drawn at random from the driver's seed). Every time the driver
-is about to enter an edge, it compares the edge's environment vector h (road type, lanes,
-complexity, and traffic low/high from the edge's occupancy at that moment) with p and picks a
-driving *mode* for that edge:
+Each driver has a ground-truth p (one value per attribute of ``models.preferences.VOCABULARY``,
+drawn from its seed). About to enter an edge, it compares the edge's h (traffic from the occupancy
+at that moment) with p and drives the edge calmly with probability
 
     P(calm) = (number of attributes where h matches p) / 4,
 
-otherwise the mode is aggressive. A road that matches p everywhere is always driven calmly, one
-that matches nowhere always aggressively. Why a probability rising with the number of matches
-rather than "calm iff everything matches": with four attributes and some rare values (three
-lanes, complex junctions, high traffic), an all-match rule leaves many drivers with hardly any
-calm traversal, so nothing could be learnt about them; with the linear rule, the calm share on
-edges with an attribute's preferred value exceeds the calm share on the other values by 1/4 for
-every attribute independently (exactly so when the attributes are independent over the roads
-driven; on the default map curved roads all have one lane, which moves the gap to about 0.17 to
-0.32), so the identifier's per-attribute rule ("the value with the highest normal share")
-recovers p.
-
-The mode is applied through libsumo on the vehicle's own copy of its type (SUMO makes one on the
-first ``vehicle.set*`` call): accel, decel, tau (desired headway), speed factor and imperfection
-(sigma) from a :class:`DrivingStyle`. It is switched as the vehicle enters the junction in front
-of the edge, or already on the edge before when the vehicle will pass its end within the next
-step (at speed it can cross a junction's internal lanes within one step), so the logged
-traversal of an edge is driven in that edge's mode and the transition happens on the junction's
-internal lanes, which are not roads and are not logged. Each mode is drawn once per traversal.
-
-Every step (0.5 s, so 2 Hz), each driver on a road (not a junction-internal ':' lane) logs one record with the
-paper's Table II fields, its edge, its trip and the edge's occupancy (see docs/trajectories.md):
-lane position, lateral lane offset, ``getAcceleration``, lateral acceleration ``v * dθ/dt`` from
-the change of ``getAngle`` since the previous step, time headway ``gap / speed`` from
-``getLeader`` (+inf with no leader within ``leader_lookahead_m`` or when standing), and speed.
-
-Drivers make back-to-back trips between random edges (SUMO routes them with ``findRoute``, so no
-forbidden turn is ever asked for) over several periods of the scenario (by default the morning
-and evening peaks, then the next day's), so traffic conditions vary. Why the peaks: the traffic
-attribute can only be identified from traversals in both classes, and high traffic is rare and
-confined to a few arterial edges at peak times (on the default scenario about 4 % of the
-traversals even in the peaks, almost none in the afternoon); an afternoon hour adds low-traffic
-traversals, of which every history has hundreds, and no high-traffic ones. The map attributes do
-not depend on the period. ``SyntheticDriverConfig(periods=...)`` drives any other mix. All drivers share one SUMO run per
-period. The history clock is ``86400 * day + SUMO time``: one monotone clock across trips,
-periods and days. Logged hours fall a little short of the hours asked for: junction time is not
-logged. Should SUMO teleport a stuck driver, the rest of the trip is logged as a new trip and
-the edge it lands on is not logged (the vehicle is reinserted at the speed limit).
+else aggressively (a :class:`DrivingStyle` on the vehicle's own type). Every 0.5 s step each driver
+on a road logs a record of the paper's Table II fields, its edge, its trip and the edge's occupancy;
+trips run back to back between random edges over several periods (the peaks by default), on one
+clock, ``86400 * day + SUMO time``. Design notes: docs/architecture.md#simulator-bridge-drivers
 """
 
 from __future__ import annotations
@@ -115,7 +80,7 @@ class SyntheticDriverConfig:
     peaks by default: each holds both traffic classes, so every hour of history can show how the
     driver takes low and high traffic; off-peak (the afternoon: occupancy 0.3 on under 1 % of the
     default scenario's edges) adds low-traffic traversals only, of which there are plenty anyway
-    (module docstring)."""
+    (docs/architecture.md#simulator-bridge-drivers)."""
     max_hours_per_run: float = 1.0
     """Driving per period run; the run starts after the period's warm-up, at its reference time."""
     leader_lookahead_m: float = 100.0

@@ -1,26 +1,14 @@
 """SUMO vehicles that drive against a running routing service, as real vehicles would.
 
-A ``Fleet`` owns nothing but a started ``Simulation`` and the service's address. Each
-``FleetVehicle``:
-
-1. asks the service for a route over HTTP (``POST /v1/routes`` with its vehicle and driver id),
-2. enters libsumo with exactly that route (``Simulation.add_vehicle``),
-3. streams telemetry over ``WS /v1/vehicles/{id}/stream`` every simulated second it is on a road
-   (edge, speed, accelerations, time headway, the simulation clock as its timestamp), and
-4. applies every plan the service pushes (``libsumo.vehicle.setRoute``; SUMO wants the new route
-   to begin with the edge the vehicle is on, which is where the service's re-plans begin).
-
-Vehicles and service run in lockstep: after each telemetry message the fleet waits for the
-service's acknowledgement and, when the acknowledgement says a re-plan was made, for that plan
-too, before the simulation moves on. A re-plan therefore reaches the vehicle on the edge it was
-planned from, and a test sees the same sequence of events on every run.
-
-With a ``bus`` the fleet is the bridge as well: every step it publishes the simulation's
-snapshot, so the service plans on the very traffic the vehicles drive in. A publish that fails
-(Redis down) is counted and the fleet drives on; the next step tries again.
-
-``ServiceProcess`` starts ``edgeroute serve`` as a subprocess on a free loopback port and waits
-for ``/readyz``, for tests and benchmarks that need a real server.
+Each ``FleetVehicle`` of a ``Fleet`` (a started ``Simulation`` and the service's address) asks for
+a route (``POST /v1/routes``), enters libsumo on exactly that route, streams telemetry over
+``WS /v1/vehicles/{id}/stream`` every simulated second on a road, and applies every plan the
+service pushes (``vehicle.setRoute``). Vehicles and service run in lockstep: after each message the
+fleet waits for the acknowledgement and any re-plan it announces, so every run sees the same
+events. With a ``bus`` the fleet is the bridge too and publishes every step's snapshot (a failed
+publish is counted, and the fleet drives on). ``ServiceProcess`` starts ``edgeroute serve`` on a
+free loopback port and waits for ``/readyz``.
+Design notes: docs/architecture.md#simulator-bridge-fleet
 """
 
 from __future__ import annotations

@@ -1,21 +1,15 @@
 """A Redis client that fails fast and says why.
 
-redis-py's defaults are made for servers that may come back: depending on the version a
-command either has no socket timeout at all (a frozen server that keeps the TCP connection
-open blocks the caller forever) or retries with exponential backoff capped at seconds per
-attempt, so one call can hang for about a minute before raising. A live-state bridge must
-rather notice quickly that its bus is gone, so ``connect`` sets every bound explicitly:
+redis-py's defaults can block a call forever (no socket timeout) or retry for about a minute; a
+live-state bridge must notice quickly that its bus is gone, so ``connect`` sets every bound:
+``socket_connect_timeout``, ``socket_timeout``, ``health_check_interval`` (an idle connection is
+PINGed before use) and a ``Retry`` with ``ExponentialBackoff`` (cap 0.25 s) and ``retries``
+attempts, which also re-subscribes pub/sub after a drop. Worst case for one command is about
 
-* ``socket_connect_timeout``: how long opening the TCP connection may take;
-* ``socket_timeout``: how long one reply may take on an open connection;
-* ``health_check_interval``: a connection idle longer than this is PINGed before use, so a
-  dead connection in the pool is found before a command is sent down it;
-* a ``Retry`` with ``ExponentialBackoff`` (cap 0.25 s) and ``retries`` attempts, which also
-  lets a pub/sub connection reconnect and re-subscribe after the server dropped it.
+    (retries + 1) * (connect_timeout + socket_timeout) + retries * 0.25 seconds
 
-Worst case for one command is therefore about ``(retries + 1) * (connect_timeout +
-socket_timeout) + retries * 0.25`` seconds: 6.5 s with the defaults, and milliseconds when
-nothing listens on the port (the connection is refused at once).
+6.5 s with the defaults; milliseconds when nothing listens on the port (refused at once).
+Design notes: docs/architecture.md#simulator-bridge-redis-client
 """
 
 from __future__ import annotations

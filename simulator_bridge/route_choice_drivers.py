@@ -1,22 +1,12 @@
 """Held-out synthetic drivers (issue 16): style from SUMO vehicle types, routes from SUMO's router.
 
-Made without the profiler's rules, to test it on drivers it was not built around:
-
-* **Style.** Each driver is normal or aggressive for the whole history, through its own SUMO
-  vehicle type (an additional file): the car-following model (Krauss or IDM) and accel, decel,
-  tau, sigma and speedFactor drawn from per-class ranges (``NORMAL_RANGES``, ``AGGRESSIVE_RANGES``);
-  a share of the normal drivers keeps SUMO's own defaults, the case the issue found flagged.
-* **Route choice.** A driver with preferences has a hidden preference vector and an effort
-  weight w: each trip SUMO's router (``vehicle.rerouteEffort``) minimises the sum over edges of
-  ``travel time x (1 + w x attributes not matching) x lognormal noise``, with the edge's
-  free-flow time (or SUMO's current travel time, ``effort_time``) and its traffic class from the
-  occupancy at the trip's start. A driver with no preference has w = 0: the same router on noisy
-  travel times.
-* **Traffic log.** Every ``conditions_interval_s`` the occupancy and travel time of every edge
-  are logged (the node's recorded live state), for the profiler's alternatives of each trip.
-
-The records are sampled as in ``simulator_bridge.drivers`` (same fields, same step), whose
-period loop drives the runs.
+Made without the profiler's rules, to test it on drivers it was not built around. Style: normal or
+aggressive for the whole history, through the driver's own vehicle type (Krauss or IDM, parameters
+from ``NORMAL_RANGES``/``AGGRESSIVE_RANGES``). Route choice: each trip ``vehicle.rerouteEffort``
+minimises the sum of travel time x (1 + w x attributes not matching) x lognormal noise (w = 0: no
+preference). Every ``conditions_interval_s`` each edge's occupancy and travel time are logged. The
+records are sampled as in ``simulator_bridge.drivers``, whose period loop drives the runs.
+Design notes: docs/architecture.md#simulator-bridge-route-choice-drivers
 """
 
 from __future__ import annotations

@@ -1,26 +1,14 @@
 """The training environment: route requests among a period's background traffic, in SUMO.
 
-Gymnasium's Env API. One episode is ``requests_per_episode`` route requests at regular simulated
-intervals, each with a random source and destination. The observation is the request's graph
-tensors and its K candidate masks; the action is a candidate index; the reward is the paper's
-r = ω_p r_p + ω_t r_t + ω_f r_f for the chosen candidate on the snapshot it was chosen on. The
-chosen route is inserted into SUMO as a real vehicle, which then drives it and loads the network
-for later requests.
-
-Reset reuses the SUMO process: the first reset runs the period's warm-up once and saves SUMO's
-state at the reference time; every reset, the first included, then loads that state with SUMO's
-random generators seeded from the episode's seed, and runs a seeded random offset so that episodes
-meet different traffic. An episode is thus a function of its seed (and the env's, which fixes the
-warm-up): the same seed meets the same background traffic whatever ran before it.
-
-Each request plans on the live snapshot with its travel times averaged over the last signal
-cycles (``models.travel_time.TravelTimeSmoother``), as the service does; a reset therefore runs
-``smoothing_warmup_s`` of simulation, read every request interval, before the first request.
-
-The ideal time Ti of a request is the request's, not the candidate's: the least free-flow time
-(length / speed limit summed, with the junctions' free-flow crossing and no signal wait) of any allowed route from the source to
-the destination, so r_t = 1 − erf(|Ti − Ta| / Ti) compares every candidate with the same best
-case, and a longer route that merely flows freely is not mistaken for a fast one.
+Gymnasium's Env API. An episode is ``requests_per_episode`` requests with random source and
+destination; observation: the request's graph tensors and K candidate masks; action: a candidate
+index; reward: r = ω_p r_p + ω_t r_t + ω_f r_f of the chosen candidate, which SUMO then drives as a
+real vehicle. Reset loads a saved warm-up state with SUMO's generators seeded from the episode's
+seed, so an episode is a function of its seed. Requests plan on smoothed travel times
+(``TravelTimeSmoother``), as the service does. Ti is the request's: the least free-flow time
+(junction crossings included, no signal wait) of any allowed route from source to destination, so
+r_t = 1 − erf(|Ti − Ta| / Ti) compares every candidate with the same best case.
+Design notes: docs/architecture.md#simulator-bridge-route-env
 """
 
 from __future__ import annotations

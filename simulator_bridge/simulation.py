@@ -1,39 +1,14 @@
 """The one handle to libsumo in this process, and live-state snapshots read from it.
 
-libsumo runs SUMO inside this process and allows a single simulation per process, so one
-``Simulation`` object owns it; episode resets use ``reload`` (``libsumo.load``), which keeps
-the process and its loaded libraries.
-
-Reading state goes through libsumo subscriptions: SUMO gathers the subscribed values in C++
-after every step and hands them over in one call per domain, instead of one Python call per
-edge and variable (which costs hundreds of milliseconds on a 5,700-edge map). Even so,
-converting results costs about a microsecond per value, so reads are incremental: only edges
-that may hold a vehicle (or the tail of one, up to ``TAIL_EDGES`` edges behind it) are
-subscribed (``_EdgeReader``), and per-edge vehicle tallies change only for vehicles that moved
-to another edge, departed, arrived or were rerouted (``_VehicleTally``).
-
-What each snapshot field means, edge by edge (edge order of ``scenario.network``):
-
-* ``occupancy``: libsumo's ``edge.getLastStepOccupancy``. In SUMO 1.28 that is already a
-  fraction 0-1 (not percent): the summed length of the vehicles on each lane over the lane
-  length, without min gaps, averaged over the edge's lanes. Clipped to 0-1.
-* ``vehicle_count``, ``mean_speed``, ``travel_time``: ``getLastStepVehicleNumber``,
-  ``getLastStepMeanSpeed`` (the mean of the lanes' mean speeds, an empty lane counting at its
-  speed limit) and ``getTraveltime`` (length / mean speed) of the last step.
-* ``future_usage``: the number of running vehicles (departed, not yet arrived) whose remaining
-  route ``route[route_index + 1:]`` contains the edge, each vehicle counted once per edge even
-  when its route loops. The edge a vehicle is on now is not "future" (``vehicle_count`` covers
-  it) unless its route comes back to it later.
-* ``signal_state``: the edge's controlled link (``network.tls_link_index``) in
-  ``trafficlight.getRedYellowGreenState``: 'G', 'g' (green without priority), 's' (green after
-  stopping), 'o'/'O' (signal off: drive with care) are GREEN, 'y'/'Y' YELLOW, 'r'/'R'/'u'
-  (red-yellow: still waiting) RED. SIGNAL_NONE where no signal controls the edge.
-* ``time_to_green``: 0 when green; otherwise the rest of the current phase
-  (``getNextSwitch - time``) plus the default durations of the following phases of the running
-  program, up to the first phase in which the link is green (a phase's ``next`` list is
-  followed by its first entry). For actuated programs this is the time under default
-  durations, not a prediction of the controller. Infinite when the program never turns the
-  link green.
+libsumo allows one simulation per process, so one ``Simulation`` owns it (resets use ``reload``).
+State is read through libsumo subscriptions, incrementally: only edges that may hold a vehicle
+(``_EdgeReader``); tallies change only for vehicles that changed edge (``_VehicleTally``). Fields
+per edge: ``occupancy`` (``getLastStepOccupancy``, a 0-1 fraction in SUMO 1.28), ``vehicle_count``,
+``mean_speed``, ``travel_time`` (last step), ``future_usage`` (running vehicles whose remaining
+route holds the edge), ``signal_state`` ('G', 'g', 's', 'o', 'O' GREEN; 'y', 'Y' YELLOW; 'r', 'R',
+'u' RED) and ``time_to_green`` (default phase durations up to the link's first green; infinite if
+it never turns green).
+Design notes: docs/architecture.md#simulator-bridge-simulation
 """
 
 from __future__ import annotations

@@ -1,28 +1,13 @@
 """The state bus: where the bridge publishes live-state snapshots and the service reads them.
 
-One interface, two backends (the broadcaster pattern):
-
-* ``MemoryStateBus`` for embedded mode, where the bridge runs in a thread of the service;
-* ``RedisStateBus`` for a bridge in its own process or on another host.
-
-Both keep only the newest snapshot: a reader wants the current state of the roads, not a
-history, so a slow reader skips straight to the latest snapshot and *counts* the skip.
-
-Redis protocol (key names in ``models.keys``). A publish is one MULTI/EXEC transaction::
-
-    SET   edgeroute:<ns>:state:latest  <snapshot wire bytes, which carry their seq>
-    SET   edgeroute:<ns>:state:seq     <seq>
-    PUBLISH edgeroute:<ns>:state:notify <seq>
-
-so the notification can only be seen after the value it announces. Pub/sub delivers at most
-once: a subscriber whose connection dropped misses notifications. A subscriber therefore never
-trusts the notification for data. On notification ``n`` it GETs the latest value and checks
-its seq is at least ``n``; when ``n`` is more than one past the last seq it returned, or when a
-newer value shows up with no notification at all (found by polling the seq key when a wait
-times out), it counts a gap in ``gaps_detected``.
-
-Sequence numbers only grow within one publisher; ``StatePublisher`` resumes numbering after
-the seq already on the bus, so a restarted bridge does not look stale to running readers.
+``MemoryStateBus`` (embedded mode) and ``RedisStateBus`` (a bridge in its own process or host) keep
+only the newest snapshot; a slow reader skips to it and counts the skip. A Redis publish is one
+MULTI/EXEC: SET ``state:latest``, SET ``state:seq``, PUBLISH ``state:notify`` (``models.keys``).
+Pub/sub is at most once, so a subscriber never trusts a notification for data: on notification n it
+GETs the latest value, and counts a gap (``gaps_detected``) when n is more than one past the last
+seq it returned or a newer value shows up unannounced (found by polling the seq key).
+``StatePublisher`` resumes numbering after the seq already on the bus.
+Design notes: docs/architecture.md#simulator-bridge-state-bus
 """
 
 from __future__ import annotations

@@ -1,19 +1,12 @@
 """Driver profiles: explicit preferences (PUT/GET/DELETE) and trajectory uploads that derive them.
 
-A stored profile is ``{"driver_id", "explicit", "derived", "report", "updated_at"}``: ``explicit``
-is a preference vector the driver set (``PreferenceVector.to_dict``), ``derived`` the profile the
-classifier identified from uploaded trajectories (``DriverProfile.to_dict``, with its confidences)
-and ``report`` the parse report of that upload. Model selection uses the explicit vector when there
-is one, else a complete derived one (see ``service.trips.effective_preference``).
-
-A trajectory upload is streamed to a temporary file as it arrives (the body-size middleware stops
-it at ``max_upload_bytes``). Up to ``async_upload_bytes`` it is profiled before the answer (201);
-above, the answer is 202 with a job to poll at ``GET /v1/jobs/{id}``. Job states are kept in the
-job store (``Stores.jobs``; on Redis one key per job, ``models.keys.job_key``), so any worker can
-answer the poll, and every write of a job's state gives it ``Settings.job_ttl_s`` (a day by default)
-to live: a finished job stays pollable that long after it ended, then its record (report and
-profile included) is gone and a poll answers 404. A job that a shutdown cancels is recorded as
-failed (best effort), so a poll does not see it running forever.
+A stored profile is ``{"driver_id", "explicit", "derived", "report", "updated_at"}``; model
+selection uses ``explicit`` when set, else a complete ``derived`` one
+(``service.trips.effective_preference``). An upload is streamed to a temporary file (stopped at
+``max_upload_bytes``); up to ``async_upload_bytes`` it is profiled before the answer (201), above
+that the answer is 202 with a job to poll at ``GET /v1/jobs/{id}``, kept in the job store for
+``Settings.job_ttl_s`` after its last write (then 404).
+Design notes: docs/architecture.md#service-routers-drivers
 """
 
 from __future__ import annotations

@@ -1,26 +1,14 @@
 """Stores on a Redis server (edge-node mode): several workers and replicas share one state.
 
-The client (``connect``) bounds every call, for the reasons given in
-``simulator_bridge/redis_client.py``: ``socket_connect_timeout`` and ``socket_timeout`` are
-explicit, and a ``Retry`` with capped exponential backoff makes a bounded number of new attempts
-after a connection error or timeout. The retry is also what reconnects after the server
-restarted: the first command on a dead pooled connection fails, and the retry opens a new one.
-Any failure that remains (refused, timed out, a Redis error reply) is raised as
-``StoreUnavailableError`` with a one-line message.
-
-Layout (names in ``models.keys``): profiles and trips are hashes of JSON strings (a trip is
-written by a script that keeps the one with the higher plan id); plan ids are HINCRBY counters;
-the bundle registry is a few hashes (records, archives, active, previous), a sorted set of
-versions per id and a generation counter. Every registry change is one Lua
-script that makes the change, INCRs the generation and PUBLISHes it on the registry channel, so
-a change, its generation and its announcement cannot be separated. Scripts also make each
-change safe to retry: re-running one whose reply was lost finds its own work done. Each
-background job is a string key of its own, written with ``SET ... EX`` so that Redis expires it.
-
-Push: each worker PSUBSCRIBEs once to the pattern of all vehicles' push channels and fans
-messages out to its local subscribers through ``LocalFanout`` (bounded queues; a slow one is
-dropped, never waited for). Pub/sub is at most once: a message published while a worker's link
-is down is lost, which the increasing plan ids let a client notice.
+``connect`` bounds every call (explicit connect and socket timeouts, a capped-backoff ``Retry`` that
+also reconnects after a server restart; see ``simulator_bridge/redis_client.py``); a failure that
+remains is raised as ``StoreUnavailableError``. Layout (names in ``models.keys``): profiles and
+trips are hashes of JSON strings (a trip is written by a script that keeps the higher plan id), plan
+ids HINCRBY counters, each job a string key written with ``SET ... EX``. Every registry change is
+one Lua script that makes the change, INCRs the generation and PUBLISHes it, so the three cannot be
+separated, and a retried script finds its own work done. Push: each worker PSUBSCRIBEs once and fans
+out through ``LocalFanout``; pub/sub is at most once (plan ids let a client notice a loss).
+Design notes: docs/architecture.md#service-stores-redis
 """
 
 from __future__ import annotations

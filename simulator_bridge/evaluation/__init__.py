@@ -1,32 +1,13 @@
 """`edgeroute evaluate`: every policy answers the same requests, in the paper's test periods.
 
-For each period and seed, each policy runs one episode of ``RouteEnv`` from the same saved SUMO
-state with the same seed, SUMO's random generators included, so it meets the same background
-traffic and the same requests (the requests are drawn on free-flow times, independent of earlier
-choices): two evaluations of the same bundles give the same report. After the last request
-the simulation runs on until the routed vehicles arrive, which gives their realized travel time.
-
-Realized travel time is tripinfo's ``duration``: from the vehicle's insertion into the network to
-its arrival (``TripTimes.duration_s``). SUMO inserts a routed vehicle only once its first road has
-room, and the wait before that is tripinfo's ``departDelay``, reported beside it: a vehicle that
-asks the service for a route is already on the road, so that wait belongs to the simulation's
-insertion rather than to the route. The realized-time goals also quote the time from the request
-to the arrival, delay included. A vehicle still driving at the drain limit has no realized time, and
-those are the slow ones, so the realized-time goals compare two policies over the requests whose
-vehicles arrived under both (``paired_realized``); each policy's own realized mean is descriptive.
-
-Every record's ideal time is the request's (``RouteRequest.ideal_time``), so |Ta − Ti| measures
-how much slower than the best free-flow route each policy's route is expected to be. The route's
-own free-flow time is kept too (``route_ideal_time``): |Ta − Ti(route)| is the delay a route meets
-(queues and red lights), the other reading of the paper's "time difference". The report gives both.
-No policy can beat the fastest path on the request-level difference (it minimises Ta, and Ti is the
-same for every route of a request, so |Ta − Ti| is least for it wherever Ta ≥ Ti), so the fastest
-path's improvement over shortest distance is the bound on that goal.
-
-Policies: shortest distance, fastest by estimated time (Ta), greedy best-of-K by immediate
-reward, the generic model, and each preference model. For each preference model, also greedy
-best-of-K under its weights, and the most satisfying of the K candidates (r_p alone), which bounds
-the satisfaction gain in the same way as the fastest path bounds the time goal.
+Each policy runs one ``RouteEnv`` episode per period and seed from the same saved SUMO state and
+seed, so it meets the same traffic and requests; the simulation then runs on until the routed
+vehicles arrive. Realized travel time is tripinfo's ``duration`` (insertion to arrival,
+``departDelay`` beside it); realized-time goals compare two policies over the requests that arrived
+under both (``paired_realized``). Records carry the request's ideal time Ti and the route's own
+(``route_ideal_time``). Policies: shortest distance, fastest (Ta), greedy best-of-K, the generic
+model, and each preference model with its greedy best-of-K and its most satisfying candidate.
+Design notes: docs/architecture.md#simulator-bridge-evaluation
 """
 
 from __future__ import annotations
