@@ -78,13 +78,15 @@ class FleetTrainConfig:
     """Replay capacity in transitions (a p = 1 episode adds about 800)."""
     version: int = 2
     """Version number written into the bundle."""
+    save_every: int = 6
+    """The bundle and the log are rewritten after every this many episodes, so a stopped run keeps them."""
 
     def __post_init__(self) -> None:
         if not self.scales or any(not 0 < s <= 10 for s in self.scales):
             raise TrainConfigError(f"FleetTrainConfig.scales must be demand scales in (0, 10], got {self.scales}")
         if not self.shares or any(not 0 < p <= 1 for p in self.shares):
             raise TrainConfigError(f"FleetTrainConfig.shares must be routed shares in (0, 1], got {self.shares}")
-        for name in ("episodes", "k", "batch_size", "updates_per_episode", "buffer_size", "version"):
+        for name in ("episodes", "k", "batch_size", "updates_per_episode", "buffer_size", "version", "save_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TrainConfigError(f"FleetTrainConfig.{name} must be a positive integer, got {value!r}")
@@ -275,8 +277,27 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
         reward = realized_reward(weights, scenario, request, trip_time_s)
         buffer.add(request.observation, request.action, reward, request.observation, True)  # type: ignore[arg-type]
 
-    rows = []
+    rows: list[dict] = []
     started = time.perf_counter()
+    path = out_dir / f"{bundle_id}.bundle"
+
+    def save() -> None:
+        wall = time.perf_counter() - started
+        training = TrainingSummary(
+            episodes=len(rows),
+            best_eval_reward=parent.manifest.training.best_eval_reward,
+            seed=config.seed,
+            date=utc_now(),
+            scenario=scenario.root.name,
+            period=config.period,
+            episodes_per_minute=round(len(rows) / (wall / 60.0), 3),
+            parent=parent.manifest.ref,
+        )
+        manifest = parent.manifest.model_copy(update={"version": config.version, "training": training})
+        save_bundle(path, manifest, {k: v.clone() for k, v in agent.q_network.state_dict().items()})
+        log_json = {"config": asdict(config), "parent": parent.manifest.ref, "wall_s": round(wall, 1), "episodes": rows}
+        write_atomic(out_dir / f"{bundle_id}.fleet-train.json", json.dumps(log_json, indent=1))
+
     for episode in range(config.episodes):
         scale, share, seed = config.episode_setting(episode)
         result = run_fleet_episode(
@@ -285,31 +306,10 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
             on_arrival=remember,
         )  # fmt: skip
         losses = [agent.update(buffer.sample(config.batch_size))["loss"] for _ in range(config.updates_per_episode)] if len(buffer) >= config.batch_size else []
-        row = {**result.summary(), "episode": episode, "loss": float(np.mean(losses)) if losses else math.nan, "buffer": len(buffer)}
-        rows.append(row)
-        log(json.dumps(row))
-    wall = time.perf_counter() - started
-    manifest = parent.manifest.model_copy(
-        update={
-            "version": config.version,
-            "training": TrainingSummary(
-                episodes=config.episodes,
-                best_eval_reward=parent.manifest.training.best_eval_reward,
-                seed=config.seed,
-                date=utc_now(),
-                scenario=scenario.root.name,
-                period=config.period,
-                episodes_per_minute=round(config.episodes / (wall / 60.0), 3),
-                parent=parent.manifest.ref,
-            ),
-        }
-    )
-    path = out_dir / f"{bundle_id}.bundle"
-    save_bundle(path, manifest, {k: v.clone() for k, v in agent.q_network.state_dict().items()})
-    write_atomic(
-        out_dir / f"{bundle_id}.fleet-train.json",
-        json.dumps({"config": asdict(config), "parent": parent.manifest.ref, "wall_s": round(wall, 1), "episodes": rows}, indent=1),
-    )
+        rows.append({**result.summary(), "episode": episode, "loss": float(np.mean(losses)) if losses else math.nan, "buffer": len(buffer)})
+        log(json.dumps(rows[-1]))
+        if (episode + 1) % config.save_every == 0 or episode + 1 == config.episodes:
+            save()
     return path
 
 
@@ -351,4 +351,47 @@ def compare(
     return rows
 
 
-__all__ = ["FleetEpisode", "FleetRequest", "FleetTrainConfig", "compare", "fine_tune", "realized_reward", "run_fleet_episode"]
+def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[dict]:
+    """Per (scale, share, policy): the mean over seeds of each episode measure, and the mean
+    difference from ``baseline`` on the same seeds with a 95% t-interval over the seeds."""
+    from scipy import stats
+
+    measures = ("realized_mean_s", "trip_time_at_limit_s", "city_trip_time_s", "arrived")
+    cells: dict[tuple[float, float, str], dict[int, dict]] = {}
+    for row in rows:
+        cells.setdefault((row["scale"], row["share"], row["policy"]), {})[row["seed"]] = row
+    out = []
+    for (scale, share, policy), by_seed in sorted(cells.items()):
+        base = cells.get((scale, share, baseline), {})
+        cell: dict = {"scale": scale, "share": share, "policy": policy, "seeds": sorted(by_seed)}
+        for measure in measures:
+            cell[measure] = float(np.mean([r[measure] for r in by_seed.values()]))
+            diffs = [r[measure] - base[seed][measure] for seed, r in by_seed.items() if seed in base]
+            if policy != baseline and diffs:
+                half = float(stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1) / math.sqrt(len(diffs))) if len(diffs) > 1 else math.nan
+                cell[f"{measure}_vs_{baseline}"] = [float(np.mean(diffs)), half]
+        out.append(cell)
+    return out
+
+
+def compare_table(cells: Sequence[dict], baseline: str = "fastest") -> str:
+    """``summarise_compare``'s cells as a markdown table."""
+    lines = [
+        f"| scale | p | policy | seeds | realized mean | at limit | city at limit | arrived | realized vs {baseline} | at limit vs {baseline} |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        def diff(measure: str) -> str:
+            value = c.get(f"{measure}_vs_{baseline}")
+            return "–" if value is None else f"{value[0]:+.1f} ± {value[1]:.1f} ({100 * value[0] / (c[measure] - value[0]):+.1f} %)"
+        lines.append(
+            f"| {c['scale']:g} | {c['share']:g} | {c['policy']} | {len(c['seeds'])} | {c['realized_mean_s']:.1f} | {c['trip_time_at_limit_s']:.1f} "
+            f"| {c['city_trip_time_s']:.1f} | {100 * c['arrived']:.1f} % | {diff('realized_mean_s')} | {diff('trip_time_at_limit_s')} |"
+        )
+    return "\n".join(lines)
+
+
+__all__ = [
+    "FleetEpisode", "FleetRequest", "FleetTrainConfig", "compare", "compare_table", "fine_tune", "realized_reward", "run_fleet_episode",
+    "summarise_compare",
+]

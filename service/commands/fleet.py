@@ -91,6 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--scales", type=_floats, default=(1.0, 1.3))
     c.add_argument("--shares", type=_floats, default=(0.3, 0.6, 1.0))
     c.add_argument("--seeds", type=_seeds, default=tuple(range(5010, 5016)))
+    c.add_argument("--policies", default="model,greedy,fastest", help="comma-separated, from model, greedy, fastest")
+    c.add_argument("--load-charge-s", type=float, default=0.6, help="the load charge of model and greedy (0: the live state alone)")
     c.set_defaults(handler=_compare)
 
 
@@ -180,12 +182,22 @@ def _compare(args: argparse.Namespace) -> int:
     import json
 
     from models.atomic_write import write_atomic
-    from simulator_bridge.fleet_training import compare
+    import sys
+
+    from simulator_bridge.fleet_training import FLEET_POLICIES, compare, compare_table, summarise_compare
     from simulator_bridge.scenario import Scenario
 
     scenario = Scenario.load(args.scenario)
     scenario.reference_time(args.period)
-    rows = compare(scenario, _generic_bundle(args.bundle, scenario), period=args.period, scales=args.scales, shares=args.shares, seeds=args.seeds)
-    write_atomic(args.out, json.dumps({"bundle": str(args.bundle), "episodes": rows}, indent=1) + "\n")
+    names = tuple(p.strip() for p in args.policies.split(",") if p.strip())
+    if not names or set(names) - set(FLEET_POLICIES):
+        raise EdgerouteError(f"--policies {args.policies!r}: choose from {', '.join(FLEET_POLICIES)}")
+    bundle = _generic_bundle(args.bundle, scenario)
+    rows = compare(scenario, bundle, period=args.period, scales=args.scales, shares=args.shares, seeds=args.seeds, policy_names=names,
+        load_charge_s=args.load_charge_s,
+    )
+    cells = summarise_compare(rows)
+    write_atomic(args.out, json.dumps({"command": " ".join(sys.argv), "bundle": str(args.bundle), "cells": cells, "episodes": rows}, indent=1) + "\n")
+    print(compare_table(cells))
     print(f"wrote {args.out}")
     return 0

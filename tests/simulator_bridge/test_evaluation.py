@@ -247,4 +247,4 @@ def test_evaluate_takes_another_networks_bundle_only_behind_the_transfer_flag(de
     assert "was trained on network" in capsys.readouterr().err
     assert cli([*args, "--allow-other-network"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    assert list(report["transferred"]) == ["generic@1"] and "**Transfer:** generic@1" in (tmp_path / "report.md").read_text()
+    assert list(report["transferred"]) == ["generic@2"] and "**Transfer:** generic@2" in (tmp_path / "report.md").read_text()
