@@ -31,6 +31,7 @@ from models.atomic_write import write_atomic
 from models.bundle import LoadedBundle, TrainingSummary, q_network, save_bundle, utc_now
 from models.dqn import DQNAgent, DQNConfig, ReplayBuffer, RouteObservation
 from models.features import FeatureBuilder, candidate_inputs
+from models.network import RoadNetwork
 from models.paths import CandidateGenerator, CandidatePath
 from models.qnet import QNetConfig
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
@@ -241,7 +242,7 @@ def realized_reward(weights: RewardWeights, scenario: Scenario, request: FleetRe
     return float(breakdown.total)
 
 
-def policies(agent: DQNAgent | None, weights: RewardWeights, network) -> dict[str, Policy]:  # noqa: ANN001
+def policies(agent: DQNAgent | None, weights: RewardWeights, network: RoadNetwork) -> dict[str, Policy]:
     """The in-process stand-ins of the node's route choices: the model's Q-values (``agent``),
     greedy best-of-K on the immediate reward, and the fastest candidate."""
     chosen: dict[str, Policy] = {
@@ -351,6 +352,73 @@ def compare(
     return rows
 
 
+HEAVY_ARRIVED_SHARE = 0.9
+"""Heavy demand is the largest scale at which at least this share of the fastest path's routed
+vehicles still arrive by the drain limit (issue #15's definition)."""
+
+
+def search_heavy_scale(
+    scenario: Scenario,
+    period: str,
+    *,
+    share: float = 0.3,
+    seeds: Sequence[int] = (5000, 5001),
+    scales: Sequence[float] = tuple(round(1.0 + 0.1 * i, 1) for i in range(11)),
+    window_s: float = 600.0,
+    drain_s: float = 600.0,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Raise the demand scale until the fastest path's routed vehicles (share ``share``, in
+    process) arrive less than ``HEAVY_ARRIVED_SHARE`` of the time, averaged over ``seeds``; the
+    heavy scale is the last one that held. Returns the record ``record_heavy_scale`` stores."""
+    network = scenario.network
+    generator = CandidateGenerator(network)
+    weights = RewardWeights.GENERIC
+    fastest = policies(None, weights, network)["fastest"]
+    tried: list[dict] = []
+    heavy: float | None = None
+    for scale in sorted(scales):
+        arrived = []
+        for seed in seeds:
+            result = run_fleet_episode(
+                scenario, period, scale=scale, share=share, seed=seed, window_s=window_s, drain_s=drain_s,
+                generator=generator, features=None, weights=weights, k=1, policy=fastest, policy_name="fastest",
+            )  # fmt: skip
+            arrived.append(result.summary()["arrived"])
+        tried.append({"scale": scale, "arrived": float(np.mean(arrived))})
+        log(json.dumps(tried[-1]))
+        if tried[-1]["arrived"] < HEAVY_ARRIVED_SHARE:
+            break
+        heavy = scale
+    if heavy is None:
+        raise TrainConfigError(
+            f"even scale {min(scales)} leaves under {HEAVY_ARRIVED_SHARE:.0%} of the fastest path's routed vehicles arriving "
+            f"in period {period!r}: the calibrated demand already gridlocks; rebuild the scenario or try lower scales"
+        )
+    return {
+        "heavy_scale": heavy, "arrived_at_least": HEAVY_ARRIVED_SHARE, "share": share, "seeds": list(seeds),
+        "window_s": window_s, "drain_s": drain_s, "tried": tried, "date": utc_now().isoformat(),
+    }  # fmt: skip
+
+
+def record_heavy_scale(scenario: Scenario, period: str, record: dict) -> None:
+    """Store ``record`` as ``periods.<period>.heavy`` in the scenario's scenario.json (atomically)."""
+    meta = json.loads((scenario.root / "scenario.json").read_text())
+    meta["periods"][period]["heavy"] = record
+    write_atomic(scenario.root / "scenario.json", json.dumps(meta, indent=2) + "\n")
+
+
+def recorded_heavy_scale(scenario: Scenario, period: str) -> float:
+    """The heavy scale ``edgeroute fleet heavy`` recorded for ``period``; TrainConfigError when none is."""
+    record = scenario.meta.get("periods", {}).get(period, {}).get("heavy")
+    if not record:
+        raise TrainConfigError(
+            f"scenario {scenario.root} has no heavy demand level for period {period!r}: run "
+            f"`edgeroute fleet heavy --scenario {scenario.root} --period {period}`, or pass --levels NAME=SCALE,..."
+        )
+    return float(record["heavy_scale"])
+
+
 def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[dict]:
     """Per (scale, share, policy): the mean over seeds of each episode measure, and the mean
     difference from ``baseline`` on the same seeds with a 95% t-interval over the seeds."""
@@ -393,5 +461,5 @@ def compare_table(cells: Sequence[dict], baseline: str = "fastest") -> str:
 
 __all__ = [
     "FleetEpisode", "FleetRequest", "FleetTrainConfig", "compare", "compare_table", "fine_tune", "realized_reward", "run_fleet_episode",
-    "summarise_compare",
+    "record_heavy_scale", "recorded_heavy_scale", "search_heavy_scale", "summarise_compare",
 ]

@@ -13,8 +13,13 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from models.errors import EdgerouteError
+
+if TYPE_CHECKING:
+    from models.bundle import LoadedBundle
+    from simulator_bridge.scenario import Scenario
 
 
 def _levels(text: str) -> dict[str, float]:
@@ -58,7 +63,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundles", required=True, type=Path, help="folder of the bundles the served node activates")
     p.add_argument("--out", type=Path, default=Path("runs/closed-loop"))
     p.add_argument("--period", default="evening")
-    p.add_argument("--levels", type=_levels, default={"calibrated": 1.0, "heavy": 1.3}, help="NAME=SCALE,... (default calibrated=1.0,heavy=1.3)")
+    p.add_argument("--levels", type=_levels, help="NAME=SCALE,... (default: calibrated=1.0 and the heavy scale `fleet heavy` recorded)")
     p.add_argument("--shares", type=_floats, default=(0.1, 0.3, 0.6, 1.0), help="routed shares p, each in (0, 1]")
     p.add_argument("--policies", default=",".join(POLICIES), help=f"comma-separated, from {', '.join(POLICIES)}")
     p.add_argument("--seeds", type=_seeds, default=(5000,), help="FIRST-LAST or a list (default 5000)")
@@ -82,6 +87,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--seed", type=int, default=6000, help="episode i drives seed + i (keep clear of the evaluation's 5000-5099)")
     t.add_argument("--updates-per-episode", type=int, default=200)
     t.set_defaults(handler=_train)
+
+    h = commands.add_parser("heavy", help="search the heavy demand level (>= 90% of fastest-path vehicles arrive) and record it in scenario.json")
+    h.add_argument("--scenario", required=True, type=Path)
+    h.add_argument("--period", default="evening")
+    h.add_argument("--share", type=float, default=0.3)
+    h.add_argument("--seeds", type=_seeds, default=(5000, 5001))
+    h.set_defaults(handler=_heavy)
 
     c = commands.add_parser("compare", help="model, greedy and fastest on the same in-process closed-loop episodes")
     c.add_argument("--scenario", required=True, type=Path)
@@ -134,15 +146,20 @@ def _evaluate(args: argparse.Namespace) -> int:
         if not sep or not name.startswith("EDGEROUTE_"):
             raise EdgerouteError(f"--service-env {item!r}: give EDGEROUTE_NAME=VALUE")
         env[name] = value
+    scenario = Scenario.load(args.scenario)
+    levels = args.levels
+    if levels is None:
+        from simulator_bridge.fleet_training import recorded_heavy_scale
+
+        levels = {"calibrated": 1.0, "heavy": recorded_heavy_scale(scenario, args.period)}
     config = ClosedLoopConfig(
-        period=args.period, levels=args.levels, shares=args.shares, seeds=args.seeds,
+        period=args.period, levels=levels, shares=args.shares, seeds=args.seeds,
         policies=tuple(p.strip() for p in args.policies.split(",") if p.strip()),
         window_s=args.window_s, drain_s=args.drain_s, telemetry_period_s=args.telemetry_period_s,
         background_rerouting_share=args.background_rerouting, service_env=env,
     )  # fmt: skip
     if not args.bundles.is_dir() or not any(args.bundles.glob("*.bundle")):
         raise EdgerouteError(f"--bundles {args.bundles}: no *.bundle files there; give the folder of the scenario's bundles")
-    scenario = Scenario.load(args.scenario)
     scenario.reference_time(config.period)
     if args.redis:
         evaluate_closed_loop(scenario, config, args.out, redis_url=args.redis, bundles_dir=args.bundles, resume=args.resume)
@@ -154,7 +171,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _generic_bundle(path: Path, scenario):  # noqa: ANN001, ANN202
+def _generic_bundle(path: Path, scenario: "Scenario") -> "LoadedBundle":
     from models.bundle import load_bundle_bytes
     from models.features import feature_spec
 
@@ -200,4 +217,18 @@ def _compare(args: argparse.Namespace) -> int:
     write_atomic(args.out, json.dumps({"command": " ".join(sys.argv), "bundle": str(args.bundle), "cells": cells, "episodes": rows}, indent=1) + "\n")
     print(compare_table(cells))
     print(f"wrote {args.out}")
+    return 0
+
+
+def _heavy(args: argparse.Namespace) -> int:
+    from simulator_bridge.fleet_training import record_heavy_scale, search_heavy_scale
+    from simulator_bridge.scenario import Scenario
+
+    scenario = Scenario.load(args.scenario)
+    scenario.reference_time(args.period)
+    if not 0 < args.share <= 1:
+        raise EdgerouteError(f"--share {args.share}: a routed share p must be in (0, 1]")
+    record = search_heavy_scale(scenario, args.period, share=args.share, seeds=args.seeds)
+    record_heavy_scale(scenario, args.period, record)
+    print(f"heavy demand for {args.period}: scale {record['heavy_scale']:g}; recorded in {scenario.root / 'scenario.json'}")
     return 0

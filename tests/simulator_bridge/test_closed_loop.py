@@ -86,10 +86,13 @@ def test_bad_settings_get_one_line_that_says_what_to_change(scenario: Scenario, 
         with pytest.raises(ClosedLoopError, match=message.replace("(", r"\(").replace(")", r"\)")):
             ClosedLoopConfig(**changes)  # type: ignore[arg-type]
     args = ["fleet", "evaluate", "--scenario", str(scenario.root), "--bundles", str(REPO / "bundles" / "default")]
-    assert cli([*args, "--shares", "0.3,1.2"]) == 2
-    assert cli([*args, "--policies", "model,oracle"]) == 2
+    assert cli([*args, "--levels", "calibrated=1.0", "--shares", "0.3,1.2"]) == 2
+    assert cli([*args, "--levels", "calibrated=1.0", "--policies", "model,oracle"]) == 2
+    assert cli(args) == 2  # no --levels, and the scenario has no heavy level recorded
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(line.startswith("edgeroute: error: ") for line in err), err
+    assert len(err) == 3 and all(line.startswith("edgeroute: error: ") for line in err), err
+    assert "must be in (0, 1]" in err[0] and "unknown policy oracle" in err[1]
+    assert "no heavy demand level for period 'evening'" in err[2] and "edgeroute fleet heavy" in err[2]
 
 
 def _trip(vid: str, routed: bool, departed: float | None, arrived: float | None, scheduled: float = 0.0) -> TripOutcome:

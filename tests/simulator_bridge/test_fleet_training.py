@@ -17,7 +17,18 @@ from models.rewards import RewardWeights, time_reward
 from models.snapshot import Snapshot
 from service.planner import ModelSet, Planner
 from simulator_bridge.errors import TrainConfigError
-from simulator_bridge.fleet_training import FleetRequest, FleetTrainConfig, compare, fine_tune, realized_reward
+import simulator_bridge.fleet_training as fleet_training
+from simulator_bridge.fleet_training import (
+    FleetEpisode,
+    FleetRequest,
+    FleetTrainConfig,
+    compare,
+    fine_tune,
+    realized_reward,
+    record_heavy_scale,
+    recorded_heavy_scale,
+    search_heavy_scale,
+)
 from simulator_bridge.scenario import Scenario
 
 REPO = Path(__file__).resolve().parents[2]
@@ -82,3 +93,36 @@ def test_a_short_run_learns_from_every_routed_trip_and_writes_a_bundle_that_serv
     rows = compare(scenario, child, period=config.period, scales=[1.0], shares=[0.3], seeds=[7], window_s=60.0, drain_s=300.0, log=lambda _: None)
     assert [r["policy"] for r in rows] == ["model", "greedy", "fastest"]
     assert len({r["routed"] for r in rows}) == 1 and rows[0]["routed"] > 0
+
+
+def test_heavy_is_the_last_scale_at_which_nine_in_ten_fastest_vehicles_arrive(
+    scenario: Scenario, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    arrived_at = {1.0: 1.0, 1.1: 0.95, 1.2: 0.91, 1.3: 0.85, 1.4: 0.99}  # falls below 0.9 at 1.3
+    ran: list[float] = []
+
+    def episode(*args: object, scale: float, policy_name: str, **kwargs: object) -> FleetEpisode:
+        ran.append(scale)
+        assert policy_name == "fastest"
+        result = FleetEpisode(scale, 0.3, 0, policy_name)
+        result.routed = [{"arrived": True, "duration_s": 1.0, "trip_time_s": 1.0}] * round(100 * arrived_at[scale])
+        result.routed += [{"arrived": False, "duration_s": None, "trip_time_s": 9.0}] * (100 - round(100 * arrived_at[scale]))
+        return result
+
+    monkeypatch.setattr(fleet_training, "run_fleet_episode", episode)
+    record = search_heavy_scale(scenario, "evening", seeds=(1,), scales=(1.0, 1.1, 1.2, 1.3, 1.4), log=lambda _: None)
+    assert record["heavy_scale"] == 1.2 and ran == [1.0, 1.1, 1.2, 1.3]  # it stops at the first scale that fails
+    assert [t["arrived"] for t in record["tried"]] == pytest.approx([1.0, 0.95, 0.91, 0.85])
+    # Recorded in scenario.json (a copy of the scenario here), and read back by the evaluation.
+    import shutil
+
+    copy = tmp_path / "scenario"
+    shutil.copytree(scenario.root, copy)
+    with pytest.raises(TrainConfigError, match="no heavy demand level for period 'evening'"):
+        recorded_heavy_scale(Scenario.load(copy), "evening")
+    record_heavy_scale(Scenario.load(copy), "evening", record)
+    assert recorded_heavy_scale(Scenario.load(copy), "evening") == 1.2
+    assert not list(copy.glob("*.tmp*"))
+    with pytest.raises(TrainConfigError, match="already gridlocks"):
+        monkeypatch.setitem(arrived_at, 1.0, 0.5)
+        search_heavy_scale(scenario, "evening", seeds=(1,), scales=(1.0, 1.1), log=lambda _: None)
