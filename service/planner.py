@@ -372,7 +372,7 @@ class Planner:
         self, start_edge: int, destination: int, snapshot: Snapshot, k: int, *, source: int | None = None
     ) -> list[CandidatePath]:
         """Up to k routes that begin with ``start_edge`` and then make only allowed turns, sorted
-        by actual time; [0] is the fastest such route (module docstring)."""
+        by actual time (Ta, load charge included); [0] is the cheapest such route (module docstring)."""
         net = self.network
         self._check_edge(start_edge)
         start_edge = int(start_edge)

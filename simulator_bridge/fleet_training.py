@@ -55,10 +55,10 @@ class FleetTrainConfig:
     """Demand scales (``closed_loop.scale_trips``); episode i uses scales[i % len]."""
     shares: tuple[float, ...] = (0.3, 0.6, 1.0)
     """Routed shares p; episode i uses shares[(i // len(scales)) % len]."""
-    episodes: int = 24
+    episodes: int = 30
     """Training episodes."""
     seed: int = 6000
-    """Episode i drives seed + i; keep clear of the evaluation's seeds (5000-5099)."""
+    """Episode i drives seed + i; keep clear of the seeds the evaluation uses."""
     window_s: float = 600.0
     """Trips departing this long after the period's reference time are routed or background."""
     drain_s: float = 600.0
@@ -73,12 +73,13 @@ class FleetTrainConfig:
     """Adam step size; small, as this fine-tunes a trained network on noisy realized rewards."""
     batch_size: int = 32
     """Transitions per gradient step."""
-    updates_per_episode: int = 150
+    updates_per_episode: int = 120
     """Gradient steps after each episode, on the replay of every episode so far."""
     buffer_size: int = 20_000
-    """Replay capacity in transitions (a p = 1 episode adds about 800)."""
-    version: int = 2
-    """Version number written into the bundle."""
+    """Replay capacity in transitions (one per routed trip)."""
+    version: int | None = None
+    """Version number written into the bundle; None: the parent's + 1 (the registry refuses an
+    upload whose version it already holds)."""
     save_every: int = 6
     """The bundle and the log are rewritten after every this many episodes, so a stopped run keeps them."""
 
@@ -87,11 +88,13 @@ class FleetTrainConfig:
             raise TrainConfigError(f"FleetTrainConfig.scales must be demand scales in (0, 10], got {self.scales}")
         if not self.shares or any(not 0 < p <= 1 for p in self.shares):
             raise TrainConfigError(f"FleetTrainConfig.shares must be routed shares in (0, 1], got {self.shares}")
-        for name in ("episodes", "k", "batch_size", "updates_per_episode", "buffer_size", "version", "save_every"):
+        for name in ("episodes", "k", "batch_size", "updates_per_episode", "buffer_size", "save_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise TrainConfigError(f"FleetTrainConfig.{name} must be a positive integer, got {value!r}")
-        if not (0 <= self.epsilon <= 1 and self.learning_rate > 0 and self.window_s > 0 and self.drain_s >= 0 and self.load_charge_s >= 0):
+        if self.version is not None and (isinstance(self.version, bool) or not isinstance(self.version, int) or self.version < 1):
+            raise TrainConfigError(f"FleetTrainConfig.version must be None or a positive integer, got {self.version!r}")
+        if not (0 <= self.epsilon <= 1 and self.learning_rate > 0 and self.window_s > 0 and self.drain_s >= 0 and math.isfinite(self.load_charge_s) and self.load_charge_s >= 0):
             raise TrainConfigError("FleetTrainConfig: epsilon must be in [0, 1], learning_rate and window_s > 0, drain_s and load_charge_s >= 0")
 
     def episode_setting(self, episode: int) -> tuple[float, float, int]:
@@ -133,7 +136,7 @@ class FleetEpisode:
     """Mean trip time at the limit of every trip of the window, routed or not."""
     wall_s: float = 0.0
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, float | int | str]:
         durations = [r["duration_s"] for r in self.routed if r["arrived"]]
         return {
             "scale": self.scale,
@@ -259,6 +262,9 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
     and ``<bundle_id>.fleet-train.json`` (every episode's summary and the losses)."""
     if parent.manifest.kind != "generic":
         raise TrainConfigError(f"closed-loop fine-tuning starts from a generic bundle, got {parent.manifest.kind} {parent.manifest.id!r}")
+    version = parent.manifest.version + 1 if config.version is None else config.version
+    if version <= parent.manifest.version:
+        raise TrainConfigError(f"the fine-tuned bundle needs a version above its parent's ({parent.manifest.ref}), got {version}")
     out_dir.mkdir(parents=True, exist_ok=True)
     weights = parent.manifest.weights()
     torch.set_num_threads(1)
@@ -274,8 +280,11 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
     def explore(request: FleetRequest) -> int:
         return agent.act(request.observation, config.epsilon, rng)  # type: ignore[arg-type]
 
+    rewards: list[list[float]] = []
+
     def remember(request: FleetRequest, trip_time_s: float) -> None:
         reward = realized_reward(weights, scenario, request, trip_time_s)
+        rewards[-1].append(reward)
         buffer.add(request.observation, request.action, reward, request.observation, True)  # type: ignore[arg-type]
 
     rows: list[dict] = []
@@ -286,7 +295,8 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
         wall = time.perf_counter() - started
         training = TrainingSummary(
             episodes=len(rows),
-            best_eval_reward=parent.manifest.training.best_eval_reward,
+            # No separate evaluation runs: the mean realized reward of the last episodes' trips.
+            best_eval_reward=round(float(np.mean([r for episode in rewards[-config.save_every:] for r in episode] or [0.0])), 6),
             seed=config.seed,
             date=utc_now(),
             scenario=scenario.root.name,
@@ -294,20 +304,24 @@ def fine_tune(scenario: Scenario, parent: LoadedBundle, config: FleetTrainConfig
             episodes_per_minute=round(len(rows) / (wall / 60.0), 3),
             parent=parent.manifest.ref,
         )
-        manifest = parent.manifest.model_copy(update={"version": config.version, "training": training})
+        manifest = parent.manifest.model_copy(update={"version": version, "training": training})
         save_bundle(path, manifest, {k: v.clone() for k, v in agent.q_network.state_dict().items()})
         log_json = {"config": asdict(config), "parent": parent.manifest.ref, "wall_s": round(wall, 1), "episodes": rows}
         write_atomic(out_dir / f"{bundle_id}.fleet-train.json", json.dumps(log_json, indent=1))
 
     for episode in range(config.episodes):
         scale, share, seed = config.episode_setting(episode)
+        rewards.append([])
         result = run_fleet_episode(
             scenario, config.period, scale=scale, share=share, seed=seed, window_s=config.window_s, drain_s=config.drain_s,
             generator=generator, features=features, weights=weights, k=config.k, policy=explore, policy_name="model",
             on_arrival=remember,
         )  # fmt: skip
         losses = [agent.update(buffer.sample(config.batch_size))["loss"] for _ in range(config.updates_per_episode)] if len(buffer) >= config.batch_size else []
-        rows.append({**result.summary(), "episode": episode, "loss": float(np.mean(losses)) if losses else math.nan, "buffer": len(buffer)})
+        rows.append(
+            {**result.summary(), "episode": episode, "mean_reward": float(np.mean(rewards[-1])) if rewards[-1] else math.nan,
+             "loss": float(np.mean(losses)) if losses else math.nan, "buffer": len(buffer)}
+        )  # fmt: skip
         log(json.dumps(rows[-1]))
         if (episode + 1) % config.save_every == 0 or episode + 1 == config.episodes:
             save()
@@ -420,8 +434,10 @@ def recorded_heavy_scale(scenario: Scenario, period: str) -> float:
 
 
 def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[dict]:
-    """Per (scale, share, policy): the mean over seeds of each episode measure, and the mean
-    difference from ``baseline`` on the same seeds with a 95% t-interval over the seeds."""
+    """Per (scale, share, policy): the mean over seeds of each episode measure, and for the
+    measures over every routed trip (trip time at the limit, the city's) the mean difference from
+    ``baseline`` on the same seeds, with a 95% t-interval over the seeds. The realized time is over
+    the trips that arrived, which differ between policies, so it gets no difference."""
     from scipy import stats
 
     measures = ("realized_mean_s", "trip_time_at_limit_s", "city_trip_time_s", "arrived")
@@ -435,7 +451,7 @@ def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[d
         for measure in measures:
             cell[measure] = float(np.mean([r[measure] for r in by_seed.values()]))
             diffs = [r[measure] - base[seed][measure] for seed, r in by_seed.items() if seed in base]
-            if policy != baseline and diffs:
+            if policy != baseline and diffs and measure in ("trip_time_at_limit_s", "city_trip_time_s"):
                 half = float(stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1) / math.sqrt(len(diffs))) if len(diffs) > 1 else math.nan
                 cell[f"{measure}_vs_{baseline}"] = [float(np.mean(diffs)), half]
         out.append(cell)
@@ -445,7 +461,7 @@ def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[d
 def compare_table(cells: Sequence[dict], baseline: str = "fastest") -> str:
     """``summarise_compare``'s cells as a markdown table."""
     lines = [
-        f"| scale | p | policy | seeds | realized mean | at limit | city at limit | arrived | realized vs {baseline} | at limit vs {baseline} |",
+        f"| scale | p | policy | seeds | realized mean | at limit | city at limit | arrived | at limit vs {baseline} | city vs {baseline} |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
@@ -454,7 +470,7 @@ def compare_table(cells: Sequence[dict], baseline: str = "fastest") -> str:
             return "–" if value is None else f"{value[0]:+.1f} ± {value[1]:.1f} ({100 * value[0] / (c[measure] - value[0]):+.1f} %)"
         lines.append(
             f"| {c['scale']:g} | {c['share']:g} | {c['policy']} | {len(c['seeds'])} | {c['realized_mean_s']:.1f} | {c['trip_time_at_limit_s']:.1f} "
-            f"| {c['city_trip_time_s']:.1f} | {100 * c['arrived']:.1f} % | {diff('realized_mean_s')} | {diff('trip_time_at_limit_s')} |"
+            f"| {c['city_trip_time_s']:.1f} | {100 * c['arrived']:.1f} % | {diff('trip_time_at_limit_s')} | {diff('city_trip_time_s')} |"
         )
     return "\n".join(lines)
 

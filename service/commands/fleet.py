@@ -81,11 +81,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--bundle", required=True, type=Path, help="the generic bundle to start from")
     t.add_argument("--out", required=True, type=Path, help="folder for generic.bundle and generic.fleet-train.json")
     t.add_argument("--period", default="evening")
-    t.add_argument("--episodes", type=int, default=48)
+    t.add_argument("--episodes", type=int, default=30)
     t.add_argument("--scales", type=_floats, default=(1.0, 1.3), help="demand scales the episodes cycle through")
     t.add_argument("--shares", type=_floats, default=(0.3, 0.6, 1.0), help="routed shares p the episodes cycle through")
     t.add_argument("--seed", type=int, default=6000, help="episode i drives seed + i (keep clear of the evaluation's 5000-5099)")
-    t.add_argument("--updates-per-episode", type=int, default=200)
+    t.add_argument("--updates-per-episode", type=int, default=120)
     t.set_defaults(handler=_train)
 
     h = commands.add_parser("heavy", help="search the heavy demand level (>= 90% of fastest-path vehicles arrive) and record it in scenario.json")
@@ -177,7 +177,10 @@ def _generic_bundle(path: Path, scenario: "Scenario") -> "LoadedBundle":
 
     if not path.is_file():
         raise EdgerouteError(f"--bundle {path}: no such file; give a generic .bundle trained on this scenario")
-    return load_bundle_bytes(path.read_bytes(), expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
+    bundle = load_bundle_bytes(path.read_bytes(), expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
+    if bundle.manifest.kind != "generic":
+        raise EdgerouteError(f"--bundle {path}: {bundle.manifest.ref} is a {bundle.manifest.kind} bundle; give the scenario's generic one")
+    return bundle
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -186,6 +189,8 @@ def _train(args: argparse.Namespace) -> int:
 
     scenario = Scenario.load(args.scenario)
     scenario.reference_time(args.period)
+    if (args.out / "generic.bundle").resolve() == args.bundle.resolve():
+        raise EdgerouteError(f"--out {args.out}: it holds the parent bundle, which the run would overwrite; give another folder")
     config = FleetTrainConfig(
         period=args.period, scales=args.scales, shares=args.shares, episodes=args.episodes, seed=args.seed,
         updates_per_episode=args.updates_per_episode,
@@ -204,6 +209,11 @@ def _compare(args: argparse.Namespace) -> int:
     from simulator_bridge.fleet_training import FLEET_POLICIES, compare, compare_table, summarise_compare
     from simulator_bridge.scenario import Scenario
 
+    if not (args.load_charge_s >= 0 and args.load_charge_s < float("inf")):
+        raise EdgerouteError(f"--load-charge-s {args.load_charge_s}: give a finite number of seconds >= 0")
+    if any(not 0 < s <= 10 for s in args.scales) or any(not 0 < p <= 1 for p in args.shares):
+        raise EdgerouteError("--scales must be in (0, 10] and --shares in (0, 1]")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     scenario = Scenario.load(args.scenario)
     scenario.reference_time(args.period)
     names = tuple(p.strip() for p in args.policies.split(",") if p.strip())

@@ -76,7 +76,7 @@ def test_a_short_run_learns_from_every_routed_trip_and_writes_a_bundle_that_serv
     path = fine_tune(scenario, parent, config, tmp_path, log=lambda _: None)
     child = load_bundle_bytes(path.read_bytes(), expected_fingerprint=scenario.network.fingerprint, expected_feature_spec=feature_spec())
     assert child.manifest.kind == "generic" and child.manifest.training.parent == parent.manifest.ref
-    assert child.manifest.version == config.version and child.manifest.weights() == parent.manifest.weights()
+    assert child.manifest.version == parent.manifest.version + 1 and child.manifest.weights() == parent.manifest.weights()
     changed = [k for k in parent.state_dict if not np.allclose(parent.state_dict[k].numpy(), child.state_dict[k].numpy())]
     assert changed  # the updates moved the weights
     log = json.loads((tmp_path / "generic.fleet-train.json").read_text())
@@ -84,11 +84,15 @@ def test_a_short_run_learns_from_every_routed_trip_and_writes_a_bundle_that_serv
     assert len(episodes) == 2 and all(e["routed"] > 0 for e in episodes)
     # Every routed trip gave one transition, arrived or not.
     assert episodes[-1]["buffer"] == sum(e["routed"] for e in episodes)
+    assert 0 < child.manifest.training.best_eval_reward <= 1 and all(0 < e["mean_reward"] <= 1 for e in episodes)
+    # A version the registry already holds is refused before anything runs.
+    with pytest.raises(TrainConfigError, match="version above its parent"):
+        fine_tune(scenario, parent, FleetTrainConfig(version=parent.manifest.version), tmp_path / "again", log=lambda _: None)
     assert all(0 < e["arrived"] <= 1 and e["trip_time_at_limit_s"] > 0 for e in episodes)
     # The child serves like any generic bundle.
     network = scenario.network
     plan = Planner(network, k=4).plan(int(network.edge_from[0]), int(network.edge_to[network.successors(0)[0]]), Snapshot.free_flow(network), ModelSet.from_bundles([child]))
-    assert plan.model["id"] == "generic" and plan.model["version"] == config.version
+    assert plan.model["id"] == "generic" and plan.model["version"] == child.manifest.version
     # The in-process comparison runs every policy on the same trips.
     rows = compare(scenario, child, period=config.period, scales=[1.0], shares=[0.3], seeds=[7], window_s=60.0, drain_s=300.0, log=lambda _: None)
     assert [r["policy"] for r in rows] == ["model", "greedy", "fastest"]
@@ -126,3 +130,18 @@ def test_heavy_is_the_last_scale_at_which_nine_in_ten_fastest_vehicles_arrive(
     with pytest.raises(TrainConfigError, match="already gridlocks"):
         monkeypatch.setitem(arrived_at, 1.0, 0.5)
         search_heavy_scale(scenario, "evening", seeds=(1,), scales=(1.0, 1.1), log=lambda _: None)
+
+
+def test_fleet_train_and_compare_refuse_bad_input_in_one_line(scenario: Scenario, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from service.cli import main as cli
+
+    bundles = REPO / "bundles" / "default"
+    base = ["--scenario", str(scenario.root)]
+    assert cli(["fleet", "compare", *base, "--bundle", str(bundles / "dpm-v1.bundle"), "--out", str(tmp_path / "c.json")]) == 2
+    assert cli(["fleet", "compare", *base, "--bundle", str(bundles / "generic.bundle"), "--load-charge-s", "-1", "--out", str(tmp_path / "c.json")]) == 2
+    assert cli(["fleet", "compare", *base, "--bundle", str(bundles / "generic.bundle"), "--policies", "oracle", "--out", str(tmp_path / "c.json")]) == 2
+    assert cli(["fleet", "train", *base, "--bundle", str(bundles / "generic.bundle"), "--out", str(bundles)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 4 and all(line.startswith("edgeroute: error: ") for line in err), err
+    assert "is a preference bundle" in err[0] and "--load-charge-s -1" in err[1] and "choose from" in err[2] and "overwrite" in err[3]
+    assert not (tmp_path / "c.json").exists()
