@@ -230,12 +230,18 @@ class Episode:
         return cls(**{**data, "trips": [TripOutcome(**t) for t in data["trips"]]})
 
 
-class _Tracker:
+class TripTracker:
     """Departures and arrivals of every trip of the window, read after each step."""
 
-    def __init__(self, outcomes: dict[str, TripOutcome], on_departed: Callable[[str, float], None] | None = None) -> None:
+    def __init__(
+        self,
+        outcomes: dict[str, TripOutcome],
+        on_departed: Callable[[str, float], None] | None = None,
+        on_arrived: Callable[[str, float], None] | None = None,
+    ) -> None:
         self.outcomes = outcomes
         self.on_departed = on_departed
+        self.on_arrived = on_arrived
         self.teleports = 0
 
     def after_step(self) -> None:
@@ -250,6 +256,8 @@ class _Tracker:
             outcome = self.outcomes.get(vid)
             if outcome is not None:
                 outcome.arrived_s = now
+                if self.on_arrived is not None:
+                    self.on_arrived(vid, now)
         self.teleports += int(libsumo.simulation.getStartingTeleportNumber())
 
 
@@ -300,7 +308,7 @@ def run_episode(
             if vid in routed_ids:
                 outcomes[vid].eta_first_s = _sumo_estimate(vid)
 
-        tracker = _Tracker(outcomes, estimate)
+        tracker = TripTracker(outcomes, estimate)
         with simulation:
             while simulation.sim_time < end_s:
                 simulation.step()
@@ -313,7 +321,7 @@ def run_episode(
         settings["EDGEROUTE_REPLAN_ETA_MARGIN"] = "10"  # plans once: no ETA re-plans to compute and ignore
     env = edge_node_env(scenario.root, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY, **settings)
     bus = RedisStateBus(connect(redis_url), namespace=namespace)
-    tracker = _Tracker(outcomes)
+    tracker = TripTracker(outcomes)
     pending = list(demand.routed)  # by departure
     network = scenario.network
     try:
@@ -340,7 +348,7 @@ def run_episode(
     return Episode(level, scale, seed, share, policy, end_s, list(outcomes.values()), tracker.teleports, time.monotonic() - started, failures)
 
 
-def _warm(fleet: Fleet, tracker: _Tracker, until_s: float) -> None:
+def _warm(fleet: Fleet, tracker: TripTracker, until_s: float) -> None:
     """While the service starts: step (publishing state) up to the window's start, then wait."""
     if fleet.simulation.sim_time < until_s:
         fleet.step()

@@ -23,7 +23,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import libsumo
 import numpy as np
 import torch
 
@@ -37,7 +36,7 @@ from models.qnet import QNetConfig
 from models.rewards import RewardWeights, candidate_rewards, route_reward_from_snapshot
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
-from simulator_bridge.closed_loop import ClosedLoopConfig, episode_demand, write_demand
+from simulator_bridge.closed_loop import ClosedLoopConfig, TripOutcome, TripTracker, episode_demand, trip_time_at_limit, write_demand
 from simulator_bridge.errors import TrainConfigError
 from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
@@ -177,13 +176,20 @@ def run_fleet_episode(
     demand = episode_demand(scenario, config, scale, seed, share)
     routed_ids = {t.vehicle_id for t in demand.routed}
     started = time.perf_counter()
-    outcome = FleetEpisode(scale, share, seed, policy_name)
     pending = list(demand.routed)
     requests: dict[str, FleetRequest] = {}
-    window = {t.vehicle_id: t.depart_s for t in demand.trips if demand.window[0] <= t.depart_s < demand.window[1]}
-    arrived_at: dict[str, float] = {}
-    departed_at: dict[str, float] = {}
+    outcomes = {
+        t.vehicle_id: TripOutcome(t.vehicle_id, t.vehicle_id in routed_ids, t.depart_s)
+        for t in demand.trips if demand.window[0] <= t.depart_s < demand.window[1]
+    }  # fmt: skip
     end_s = demand.window[1] + drain_s
+
+    def arrived(vehicle_id: str, arrived_s: float) -> None:
+        request = requests.get(vehicle_id)
+        if request is not None and on_arrival is not None:
+            on_arrival(request, arrived_s - request.scheduled_s)
+
+    tracker = TripTracker(outcomes, on_arrived=arrived)
     smoother = TravelTimeSmoother(network)
     with tempfile.TemporaryDirectory(prefix="edgeroute-fleet-train-") as tmp:
         route_file = Path(tmp) / "background.rou.xml"
@@ -192,14 +198,8 @@ def run_fleet_episode(
         with Simulation(scenario, period, seed=seed, demand_files=[*vtypes, route_file]) as sim:
             while sim.sim_time < end_s:
                 sim.step()
+                tracker.after_step()
                 now = sim.sim_time
-                for vid in libsumo.simulation.getDepartedIDList():
-                    departed_at[vid] = now - 1.0
-                for vid in libsumo.simulation.getArrivedIDList():
-                    arrived_at[vid] = now - 1.0
-                    request = requests.get(vid)
-                    if request is not None and on_arrival is not None:
-                        on_arrival(request, arrived_at[vid] - request.scheduled_s)
                 snapshot = smoother.update(sim.read_snapshot())
                 while pending and pending[0].depart_s <= now:
                     trip = pending.pop(0)
@@ -215,10 +215,11 @@ def run_fleet_episode(
                     request.action = int(policy(request))
                     sim.add_vehicle(trip.vehicle_id, candidates[request.action].edge_ids(network), type_id=trip.type_id)
                     requests[trip.vehicle_id] = request
+    outcome = FleetEpisode(scale, share, seed, policy_name)
     for vid, request in requests.items():
-        home = vid in arrived_at
-        trip_time = (arrived_at[vid] if home else end_s) - request.scheduled_s
-        if not home and on_arrival is not None:
+        trip = outcomes[vid]
+        trip_time = trip_time_at_limit(trip, end_s)
+        if trip.arrived_s is None and on_arrival is not None:
             on_arrival(request, trip_time)
         outcome.routed.append(
             {
@@ -227,11 +228,11 @@ def run_fleet_episode(
                 "ideal_time": request.ideal_time,
                 "actual_time": request.candidates[request.action].actual_time,
                 "trip_time_s": trip_time,
-                "arrived": home,
-                "duration_s": arrived_at[vid] - departed_at.get(vid, request.scheduled_s) if home else None,
+                "arrived": trip.arrived_s is not None,
+                "duration_s": trip.duration_s,
             }
         )
-    outcome.city_trip_time_s = float(np.mean([arrived_at.get(v, end_s) - d for v, d in window.items()])) if window else math.nan
+    outcome.city_trip_time_s = float(np.mean([trip_time_at_limit(t, end_s) for t in outcomes.values()])) if outcomes else math.nan
     outcome.wall_s = time.perf_counter() - started
     return outcome
 
