@@ -17,6 +17,8 @@ import hashlib
 import hmac
 import ipaddress
 from dataclasses import dataclass, field
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Annotated, Any, Literal, Protocol
 
 from fastapi import Depends
@@ -29,7 +31,7 @@ from service.metrics import Metrics
 from service.planner import Planner
 from service.registry_watcher import RegistryWatcher
 from service.jobs import JobRunner
-from service.settings import Settings
+from service.settings import Settings, vehicle_binding
 from service.stores import Stores
 from service.stores.base import BundleRegistry, ProfileStore, PushHub, TripStore, VehicleOwner
 from service.vehicles import VehicleRuntime
@@ -51,6 +53,10 @@ class Principal:
     driver_id: str | None = None
     anonymous: bool = False
     key_id: str = ANONYMOUS_KEY_ID
+    vehicles: frozenset[str] | None = None
+    """The vehicle ids this key may use, when the node lists them; None: any id no key lists."""
+    listed_vehicles: Mapping[str, VehicleOwner] = field(default_factory=dict, compare=False, repr=False)
+    """Every listed vehicle id of the node's keys, with its key and driver (``service.ownership``)."""
 
     @property
     def is_operator(self) -> bool:
@@ -78,12 +84,16 @@ class KeyRing:
 
     def __init__(self, settings: Settings) -> None:
         entries: list[tuple[bytes, Principal]] = []
-        for key, driver in sorted(settings.vehicle_api_keys.items()):
-            digest = _digest(key)
-            entries.append((digest, Principal("vehicle", driver or None, key_id=_key_id(digest))))
+        listed: dict[str, VehicleOwner] = {}
+        bindings = [(_digest(key), *vehicle_binding(binding)) for key, binding in sorted(settings.vehicle_api_keys.items())]
+        for digest, driver, vehicles in bindings:
+            listed.update((vehicle_id, VehicleOwner(_key_id(digest), driver)) for vehicle_id in vehicles or ())
+        self.listed_vehicles: Mapping[str, VehicleOwner] = MappingProxyType(listed)
+        for digest, driver, vehicles in bindings:
+            entries.append((digest, Principal("vehicle", driver, key_id=_key_id(digest), vehicles=vehicles, listed_vehicles=self.listed_vehicles)))
         for key in sorted(settings.operator_api_keys):
             digest = _digest(key)
-            entries.append((digest, Principal("operator", key_id=_key_id(digest))))
+            entries.append((digest, Principal("operator", key_id=_key_id(digest), listed_vehicles=self.listed_vehicles)))
         self._entries = tuple(entries)
         self.anonymous_loopback = settings.anonymous_loopback and not entries
 
@@ -131,7 +141,7 @@ def authenticate(connection: HTTPConnection, keys: KeyRing) -> Principal:
     if key is None:
         client = connection.client
         if keys.open_on_loopback and _is_loopback(client.host if client else None):
-            return Principal("operator", anonymous=True)
+            return Principal("operator", anonymous=True, listed_vehicles=keys.listed_vehicles)
         raise ProblemError(
             401,
             "this endpoint needs an API key: send 'Authorization: Bearer KEY' or 'X-API-Key: KEY'",

@@ -1,15 +1,11 @@
 """Who may use a vehicle id: the key that registered it, and operators.
 
-A key registers a vehicle id by using it first: a route naming its ``vehicle_id``, or a stream
-opened on it. The id then belongs to that key, and to the driver the route was planned for, for
-``Settings.vehicle_owner_ttl_s`` after its last use by that key (a route, telemetry over HTTP, an
-open stream, which renews it while it stays open). Every vehicle route checks it here, and another
-vehicle key gets 403 whatever the route. An id that an operator registers (planning for a vehicle
-nobody holds) is reachable by operators only. Operators use every vehicle without renewing it, plan
-a registered vehicle only for its driver, and release an id with ``DELETE /v1/vehicles/{id}``.
-
-A registration that finds the id free deletes whatever trip a former owner left under it, so the
-new owner never reads, re-plans or is pushed a trip that is not its own.
+A key registers an id by using it first (a route naming it, a stream opened on it), for itself and
+the driver the route was planned for, until ``Settings.vehicle_owner_ttl_s`` after its last use.
+Another vehicle key reading it gets the 404 of an unregistered id; claiming it gets 403. A key
+listed with vehicle ids (``KEY=DRIVER:V1+V2`` in ``EDGEROUTE_VEHICLE_KEYS``) uses only those, and
+no other key may take them. A fresh registration deletes the trip a former owner left under the id.
+Design notes: docs/reliability.md#who-may-use-a-vehicle-serviceownershippy
 """
 
 from __future__ import annotations
@@ -68,32 +64,56 @@ async def use_vehicle(
     ``register`` (routes and streams) makes the caller the owner of an id nobody holds, for
     ``driver_id`` (a vehicle key's own driver when None), and clears what a former owner left under
     it (the store deletes the trip with the claim; ``runtime`` forgets this worker's state).
-    ``renew=False`` checks without keeping the id registered any longer (a check per pushed plan). Without it (reading a trip,
-    telemetry) an unregistered id is 404 for vehicle keys, as it has no trip of theirs.
-    403 for another key's vehicle; StoreUnavailableError (503) when the store does not answer.
+    A listed id (``check_listed``) is registered to the key that lists it, whoever claims it.
+    Without ``register`` (reading a trip, telemetry, an open stream's check) an id that is not the
+    caller's is 404 for vehicle keys, whether another key holds it or nobody does. ``renew=False``
+    checks without keeping the id registered any longer (a check per pushed plan). 403 when a claim
+    finds another key's vehicle, or the id is not this key's to use; StoreUnavailableError (503)
+    when the store does not answer.
     """
     timeout_s = 2 * settings.redis_timeout_s
     ttl_s = settings.vehicle_owner_ttl_s
+    listed = check_listed(principal, vehicle_id)
     if register:
-        claimant = VehicleOwner(key_id=principal.key_id, driver_id=driver_id if principal.is_operator else principal.driver_id)
+        if listed is not None:
+            claimant = listed
+        else:
+            claimant = VehicleOwner(key_id=principal.key_id, driver_id=driver_id if principal.is_operator else principal.driver_id)
         owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
         if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
             runtime.forget(vehicle_id)
-    else:
-        # Only the owner's own use keeps the id registered (not an operator's look, not a rival's try).
-        keep = renew and not principal.is_operator
-        owner = await bounded(trips.owner(vehicle_id, ttl_s if keep else None, renew_for=principal.key_id), timeout_s)
-        if owner is None:
-            if principal.is_operator:
-                return None
-            raise no_trip(vehicle_id)
-    if not principal.owns(owner):
+        if not principal.owns(owner):
+            raise ProblemError(
+                403,
+                f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
+                slug="forbidden",
+            )
+        return owner
+    # Only the owner's own use keeps the id registered (not an operator's look, not a rival's try).
+    keep = renew and not principal.is_operator
+    owner = await bounded(trips.owner(vehicle_id, ttl_s if keep else None, renew_for=principal.key_id), timeout_s)
+    if owner is None and principal.is_operator:
+        return None
+    if owner is None or not principal.owns(owner):
+        # Another key's vehicle reads as one nobody registered: a key learns nothing of others' ids.
+        raise no_trip(vehicle_id)
+    return owner
+
+
+def check_listed(principal: Principal, vehicle_id: str) -> VehicleOwner | None:
+    """The owner the node lists for ``vehicle_id`` (None: not listed); 403 when a vehicle key may
+    not use it: it is listed for another key, or the key has a list and the id is not on it."""
+    listed = principal.listed_vehicles.get(vehicle_id)
+    if principal.is_operator:
+        return listed
+    allowed = vehicle_id in principal.vehicles if principal.vehicles is not None else listed is None
+    if not allowed:
         raise ProblemError(
             403,
-            f"vehicle {vehicle_id!r} is registered to another key; use the key that registered it, or another vehicle id",
+            f"this vehicle key may not use vehicle id {vehicle_id!r}: EDGEROUTE_VEHICLE_KEYS lists the ids each key may use",
             slug="forbidden",
         )
-    return owner
+    return listed
 
 
 async def hold_vehicle(principal: Principal, trips: TripStore, vehicle_id: str, settings: Settings) -> None:

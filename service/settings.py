@@ -3,8 +3,8 @@
 ``REDIS_URL`` (no prefix) switches from embedded mode (stores in memory, the SUMO bridge in a child
 process the service supervises) to edge-node mode (state, stores and push on Redis, a separate
 ``edgeroute bridge`` process, any number of workers). API keys are comma-separated lists:
-``EDGEROUTE_VEHICLE_KEYS="KEY1=driver-a,KEY2"`` (vehicle keys, optionally bound to a driver, whose
-profile alone a bound key may touch) and ``EDGEROUTE_OPERATOR_KEYS="KEY3,KEY4"`` (bundles and any
+``EDGEROUTE_VEHICLE_KEYS="KEY1=driver-a:car-1+car-2,KEY2"`` (vehicle keys, optionally bound to a
+driver, whose profile alone a bound key may touch, and to the only vehicle ids they may use) and ``EDGEROUTE_OPERATOR_KEYS="KEY3,KEY4"`` (bundles and any
 driver). With no key configured, only anonymous loopback clients are allowed
 (``EDGEROUTE_ANONYMOUS_LOOPBACK``, on by default).
 Design notes: docs/architecture.md#service-settings
@@ -21,6 +21,7 @@ from pydantic import AliasChoices, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.errors import SettingsError
+from service.schemas import ID_PATTERN
 
 #: A key shorter than this is guessable; the service refuses to start with one.
 MIN_KEY_LENGTH = 16
@@ -83,7 +84,8 @@ class Settings(BaseSettings):
     """Simulated seconds per wall-clock second for the embedded bridge (1 = real time)."""
 
     vehicle_api_keys: Annotated[dict[str, str], NoDecode] = Field(default_factory=dict, validation_alias=AliasChoices("EDGEROUTE_VEHICLE_KEYS", "vehicle_api_keys"))
-    """Vehicle keys mapped to the driver id they are bound to ("" when unbound)."""
+    """Vehicle keys mapped to their binding: the driver id ("" when unbound), optionally followed by
+    ``:`` and the vehicle ids the key may use, joined by ``+`` (``vehicle_binding`` parses it)."""
     operator_api_keys: Annotated[frozenset[str], NoDecode] = Field(default_factory=frozenset, validation_alias=AliasChoices("EDGEROUTE_OPERATOR_KEYS", "operator_api_keys"))
     """Operator keys: models and every driver."""
     anonymous_loopback: bool = True
@@ -190,6 +192,13 @@ class Settings(BaseSettings):
                     f"an API key of {len(key)} characters is too short to be safe; use at least {MIN_KEY_LENGTH} "
                     "(e.g. `python -c 'import secrets; print(secrets.token_urlsafe(24))'`)"
                 )
+        listed: dict[str, str] = {}
+        for key, binding in sorted(self.vehicle_api_keys.items()):
+            _, vehicles = vehicle_binding(binding)
+            for vehicle_id in vehicles or ():
+                if vehicle_id in listed:
+                    raise ValueError(f"vehicle id {vehicle_id!r} is listed for two vehicle keys in EDGEROUTE_VEHICLE_KEYS; list each vehicle under one key")
+                listed[vehicle_id] = key
         both = set(self.vehicle_api_keys) & set(self.operator_api_keys)
         if both:
             raise ValueError("a key is listed both as a vehicle key and as an operator key; give each role its own keys")
@@ -202,6 +211,23 @@ class Settings(BaseSettings):
     @property
     def keys_configured(self) -> bool:
         return bool(self.vehicle_api_keys or self.operator_api_keys)
+
+
+def vehicle_binding(binding: str) -> tuple[str | None, frozenset[str] | None]:
+    """(driver id or None, vehicle ids or None) of a vehicle key's binding, ``DRIVER[:V1+V2...]``.
+
+    None for the vehicles: the key may use any id that no other key lists. ValueError names a bad id.
+    """
+    driver, colon, listed = binding.partition(":")
+    driver = driver.strip()
+    for what, value in (("driver id", driver), *(("vehicle id", v) for v in listed.split("+"))):
+        if (value or (what == "vehicle id" and colon)) and not re.fullmatch(ID_PATTERN, value):
+            raise ValueError(
+                f"invalid {what} {value!r} in EDGEROUTE_VEHICLE_KEYS: ids are 1 to 64 letters, digits, '.', '_' or '-', starting with a letter or digit "
+                "(KEY=DRIVER, KEY=DRIVER:VEHICLE+VEHICLE or KEY=:VEHICLE)"
+            )
+    vehicles = frozenset(v for v in listed.split("+")) if colon else None
+    return driver or None, vehicles
 
 
 NAMESPACE_RULE = "1 to 64 letters, digits, '_', '.' or '-'"

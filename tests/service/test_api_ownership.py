@@ -57,9 +57,14 @@ Outcome = str  # "allowed" or "denied"
 Call = Callable[[Any, dict[str, str], str, str], Outcome]
 
 
-def _http_outcome(response: httpx.Response) -> Outcome:
+def _http_outcome(response: httpx.Response, *, read: bool = False) -> Outcome:
+    """"denied" for a 403, and for a read (``read``) the 404 of an id nobody registered."""
     if response.status_code == 403:
         assert_problem(response, 403)
+        return "denied"
+    if read and response.status_code == 404:
+        assert_problem(response, 404)
+        assert response.json()["type"].endswith("/no-trip"), response.text
         return "denied"
     assert response.status_code not in (401, 500), response.text
     assert response.status_code < 400, f"{response.request.method} {response.request.url.path}: {response.status_code} {response.text}"
@@ -72,11 +77,11 @@ def _route(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) -> 
 
 
 def _trip(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) -> Outcome:
-    return _http_outcome(client.http.get(f"/v1/vehicles/{vehicle_id}/trip", headers=headers))
+    return _http_outcome(client.http.get(f"/v1/vehicles/{vehicle_id}/trip", headers=headers), read=True)
 
 
 def _telemetry(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) -> Outcome:
-    return _http_outcome(client.http.post(f"/v1/vehicles/{vehicle_id}/telemetry", json={"edge": edge, "speed": 8.0}, headers=headers))
+    return _http_outcome(client.http.post(f"/v1/vehicles/{vehicle_id}/telemetry", json={"edge": edge, "speed": 8.0}, headers=headers), read=True)
 
 
 def _events(client: Any, headers: dict[str, str], vehicle_id: str, edge: str) -> Outcome:
@@ -236,6 +241,62 @@ def test_an_operator_plans_a_registered_vehicle_for_its_driver_only(api_factory:
     assert api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["alice"]).json()["driver_id"] == "alice"
 
 
+def test_another_keys_vehicle_reads_exactly_as_an_unregistered_one(api_factory: Any) -> None:
+    api: Api = api_factory(vehicle_api_keys=KEYS)
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a"), headers=ROLES["alice"]).status_code == 200
+    for method, path, body in (("GET", "trip", None), ("POST", "telemetry", {"edge": api.network.edge_ids[0], "speed": 1.0})):
+        taken = api.client.request(method, f"/v1/vehicles/car-a/{path}", json=body, headers=ROLES["bob"])
+        free = api.client.request(method, f"/v1/vehicles/car-z/{path}", json=body, headers=ROLES["bob"])
+        assert taken.status_code == free.status_code == 404, (taken.text, free.text)
+        assert taken.json()["detail"].replace("car-a", "car-z") == free.json()["detail"]
+        assert taken.json()["type"] == free.json()["type"]
+
+
+LISTED_KEYS = {ALICE_KEY: "alice:car-a1+car-a2", BOB_KEY: "bob", UNBOUND_KEY: ":van-1"}
+
+
+def test_a_listed_vehicle_is_its_keys_alone(api_factory: Any) -> None:
+    api: Api = api_factory(vehicle_api_keys=LISTED_KEYS)
+    # Nobody else can take a listed id, used or not, and the answer does not say which.
+    for vehicle in ("car-a1", "car-a2"):
+        for role in ("bob", "unbound"):
+            assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id=vehicle), headers=ROLES[role]), 403)
+            assert_problem(api.client.get(f"/v1/vehicles/{vehicle}/events", headers=ROLES[role]), 403)
+            assert_problem(api.client.get(f"/v1/vehicles/{vehicle}/trip", headers=ROLES[role]), 403)
+    # A listed key uses only its own ids.
+    assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-free"), headers=ROLES["alice"]), 403)
+    assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="van-1"), headers=ROLES["alice"]), 403)
+    mine = api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a1"), headers=ROLES["alice"])
+    assert mine.status_code == 200 and mine.json()["trip"]["registered"], mine.text
+    # An unlisted key still registers unlisted ids first come, first served.
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-free"), headers=ROLES["bob"]).status_code == 200
+    # An operator planning a listed vehicle registers it to its key and driver, not to itself.
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a2"), headers=OPERATOR).status_code == 200
+    trip = api.client.get("/v1/vehicles/car-a2/trip", headers=ROLES["alice"])
+    assert trip.status_code == 200 and trip.json()["driver_id"] == "alice", trip.text
+    assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="van-1", driver_id="alice"), headers=OPERATOR), 409)
+
+
+def test_vehicle_key_listings_are_checked_at_start_up() -> None:
+    from pydantic import ValidationError
+
+    from service.settings import Settings, vehicle_binding
+
+    assert vehicle_binding("alice:car-1+car-2") == ("alice", frozenset({"car-1", "car-2"}))
+    assert vehicle_binding(":car-3") == (None, frozenset({"car-3"}))
+    assert vehicle_binding("alice") == ("alice", None) and vehicle_binding("") == (None, None)
+    assert Settings(vehicle_api_keys=f"{ALICE_KEY}=alice:car-1+car-2,{BOB_KEY}").vehicle_api_keys[ALICE_KEY] == "alice:car-1+car-2"
+    for bad, says in (
+        (f"{ALICE_KEY}=alice:car-1,{BOB_KEY}=bob:car-1", "listed for two vehicle keys"),
+        (f"{ALICE_KEY}=alice:", "invalid vehicle id ''"),
+        (f"{ALICE_KEY}=alice:car 1", "invalid vehicle id 'car 1'"),
+        (f"{ALICE_KEY}=al/ice", "invalid driver id 'al/ice'"),
+    ):
+        with pytest.raises(ValidationError, match=says) as raised:
+            Settings(vehicle_api_keys=bad)
+        assert ALICE_KEY not in str(raised.value)  # the error never echoes a key
+
+
 def test_an_unregistered_vehicle_has_no_trip_for_vehicle_keys(api_factory: Any) -> None:
     api: Api = api_factory(vehicle_api_keys=KEYS)
     assert_problem(api.client.get("/v1/vehicles/nobody/trip", headers=ROLES["bob"]), 404)
@@ -364,7 +425,7 @@ def test_an_operators_trip_and_a_lapsed_owners_trip_are_no_one_elses(api_factory
     assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a"), headers=ROLES["unbound2"]).json()["trip"]["registered"]
     trip = api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["unbound2"]).json()
     assert trip["driver_id"] is None and trip["plan_id"] > 1  # its own trip, planned for no driver
-    assert_problem(api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["alice"]), 403)
+    assert_problem(api.client.get("/v1/vehicles/car-a/trip", headers=ROLES["alice"]), 404)
     # Lapsed again, then taken by a stream first: the former trip is gone, not handed over.
     _expire_owner(api, "car-a")
     with api.client.websocket_connect(f"/v1/vehicles/car-a/stream?api_key={BOB_KEY}") as ws:
