@@ -215,12 +215,17 @@ class FeatureBuilder:
         node[destination, self._destination_col] = 1.0
         return node
 
+    def edge_attr(self, snapshot: Snapshot) -> torch.Tensor:
+        """``edge_features`` as a tensor, once per frozen snapshot (``Snapshot.derived``): shared
+        by every request on the snapshot, so never written to."""
+        return snapshot.derived(("edge_attr", self.network.fingerprint), lambda: torch.from_numpy(self.edge_features(snapshot)))
+
     def build(self, snapshot: Snapshot, source: int, destination: int) -> GraphFeatures:
         """Graph tensors for a request from ``source`` to ``destination`` (junction indices)."""
         return GraphFeatures(
             node_x=torch.from_numpy(self.node_features(source, destination)),
             edge_index=self.edge_index,
-            edge_attr=torch.from_numpy(self.edge_features(snapshot)),
+            edge_attr=self.edge_attr(snapshot),
         )
 
 

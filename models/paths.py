@@ -33,7 +33,12 @@ from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, Snapshot
 
 
 def check_snapshot(network: RoadNetwork, snapshot: Snapshot) -> None:
-    """Raise unless the snapshot was taken on this network and its times are usable."""
+    """Raise unless the snapshot was taken on this network and its times are usable; once per
+    frozen snapshot (where it enters: ``TravelTimeSmoother.update``), every call otherwise."""
+    snapshot.derived(("checked", network.fingerprint), lambda: _check_snapshot(network, snapshot))
+
+
+def _check_snapshot(network: RoadNetwork, snapshot: Snapshot) -> None:
     if snapshot.fingerprint != network.fingerprint:
         raise SnapshotMismatchError(
             f"snapshot {snapshot.seq} was taken on network {snapshot.fingerprint[:12]}…, not on this one "
@@ -155,7 +160,13 @@ def junction_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
 def edge_costs(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     """Seconds to drive each edge now and cross the junction at its end (module docstring's model)."""
     check_snapshot(network, snapshot)
-    return edge_travel_times(network, snapshot) + junction_costs(network, snapshot)
+    return snapshot.derived(("edge_costs", network.fingerprint), lambda: _read_only(edge_travel_times(network, snapshot) + junction_costs(network, snapshot)))
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    # Arrays kept on a snapshot (Snapshot.derived) are shared by every request that reads them.
+    array.setflags(write=False)
+    return array
 
 
 def load_charge(network: RoadNetwork, snapshot: Snapshot, load_charge_s: float) -> np.ndarray:
@@ -664,17 +675,23 @@ class CandidateGenerator:
         """(travel, cost) per edge that the searches and Ta use: the cost model's, plus the
         load charge when ``CandidateSettings.load_charge_s`` is set. Checks the snapshot."""
         check_snapshot(self.network, snapshot)
+        return snapshot.derived(("search_times", self.network.fingerprint, self.settings.load_charge_s), lambda: self._compute_times(snapshot))
+
+    def _compute_times(self, snapshot: Snapshot) -> tuple[np.ndarray, np.ndarray]:
         travel = edge_travel_times(self.network, snapshot)
         cost = travel + junction_costs(self.network, snapshot)
         if self.settings.load_charge_s:
             load = load_charge(self.network, snapshot, self.settings.load_charge_s)
             travel, cost = travel + load, cost + load
-        return travel, cost
+        return _read_only(travel), _read_only(cost)
 
     def _per_snapshot(self, snapshot: Snapshot) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(signal wait, run, queue) arrays that every path evaluated on ``snapshot`` reads."""
         net = self.network
-        return signal_wait(net, snapshot), run_times(net, snapshot), queue_discharge(net, snapshot)
+        return snapshot.derived(
+            ("path_times", net.fingerprint),
+            lambda: (_read_only(signal_wait(net, snapshot)), _read_only(run_times(net, snapshot)), _read_only(queue_discharge(net, snapshot))),
+        )
 
     def _evaluate(
         self,

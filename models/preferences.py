@@ -185,15 +185,21 @@ def static_attribute_codes(network: RoadNetwork, edges: np.ndarray | None = None
 
 
 def edge_attribute_codes(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
-    """(E, 4) int64 codes of every edge's environment vector h at the snapshot's time."""
+    """(E, 4) int64 codes of every edge's environment vector h at the snapshot's time (read-only;
+    once per frozen snapshot)."""
     if snapshot.num_edges != network.num_edges:
         raise ValueError(
             f"snapshot has {snapshot.num_edges} edges but the network has {network.num_edges}; "
             "use a snapshot published for this network"
         )
+    return snapshot.derived(("edge_codes", network.fingerprint), lambda: _edge_attribute_codes(network, snapshot))
+
+
+def _edge_attribute_codes(network: RoadNetwork, snapshot: Snapshot) -> np.ndarray:
     codes = np.empty((network.num_edges, len(ATTRIBUTES)), dtype=np.int64)
     codes[:, :3] = static_attribute_codes(network)
     codes[:, 3] = snapshot.occupancy >= TRAFFIC_HIGH_OCCUPANCY
+    codes.setflags(write=False)
     return codes
 
 

@@ -260,7 +260,7 @@ def candidate_rewards(
             raise ValueError("satisfaction of an empty route is undefined; a route needs at least one edge")
         if edges.min() < 0 or edges.max() >= network.num_edges:
             raise ValueError(f"route edge indices must be in 0..{network.num_edges - 1}")
-    r_f = flow_reward(snapshot.occupancy)
+    r_f = snapshot.derived(("flow_reward",), lambda: flow_reward(snapshot.occupancy))
     r_p = [0.0] * len(routes)
     if preference is not None and routes:
         all_edges = np.concatenate(routes)

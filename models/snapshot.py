@@ -15,7 +15,9 @@ import math
 import struct
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field, fields
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -44,9 +46,16 @@ SIGNAL_WINDOW_FIELDS = ("time_to_red", "green_time", "cycle_time")
 earlier version still feeds the planner, which then charges only ``time_to_green``."""
 
 
+_T = TypeVar("_T")
+
+
 @dataclass(eq=False)
 class Snapshot:
-    """Per-edge arrays of length E (edge order of the RoadNetwork) plus identity and time."""
+    """Per-edge arrays of length E (edge order of the RoadNetwork) plus identity and time.
+
+    ``freeze`` makes it immutable, as a published snapshot is: its checks and the arrays derived
+    from it are then computed once and kept on it (``derived``), not once per request.
+    """
 
     seq: int
     sim_time: float
@@ -62,6 +71,39 @@ class Snapshot:
     time_to_red: np.ndarray | None = None
     green_time: np.ndarray | None = None
     cycle_time: np.ndarray | None = None
+    _frozen: bool = field(default=False, init=False, repr=False)
+    _derived: dict[Hashable, Any] = field(default_factory=dict, init=False, repr=False)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if getattr(self, "_frozen", False):
+            raise AttributeError(f"snapshot {self.seq} is frozen (published); make a changed copy with dataclasses.replace")
+        object.__setattr__(self, name, value)
+
+    def freeze(self) -> "Snapshot":
+        """Make the fields final and the arrays read-only copies (whoever else holds the arrays
+        given may still write theirs); returns self."""
+        for name in ARRAY_FIELDS:
+            array = getattr(self, name).copy()
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+        object.__setattr__(self, "_frozen", True)
+        return self
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    def derived(self, key: Hashable, compute: Callable[[], _T]) -> _T:
+        """``compute()``, kept under ``key`` on a frozen snapshot (the per-snapshot cache; the key
+        names what is computed and every parameter it depends on), computed anew otherwise."""
+        if not self._frozen:
+            return compute()
+        try:
+            return self._derived[key]
+        except KeyError:
+            value = compute()
+            self._derived[key] = value  # two threads may both compute it: the same value
+            return value
 
     def __post_init__(self) -> None:
         n = None

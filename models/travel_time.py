@@ -66,7 +66,8 @@ class TravelTimeSmoother:
         return None if self._vehicles is None or self._distance is None else self._distance / self._vehicles
 
     def update(self, snapshot: Snapshot) -> Snapshot:
-        """Fold ``snapshot`` into the average; return it with ``travel_time`` from the average."""
+        """Fold ``snapshot`` into the average; return it with ``travel_time`` from the average,
+        frozen: this is where live state enters the planner, the env and the fleet runs."""
         if snapshot.num_edges != len(self._length):
             raise ValueError(
                 f"snapshot has {snapshot.num_edges} edges but the smoother's network has {len(self._length)}; "
@@ -88,4 +89,4 @@ class TravelTimeSmoother:
             self._distance = self._distance + alpha * (distance - self._distance)
         self._sim_time = float(snapshot.sim_time)
         travel = self._length / np.maximum(self._distance / self._vehicles, QUEUE_DISCHARGE_SPEED_MPS)
-        return replace(snapshot, travel_time=travel)
+        return replace(snapshot, travel_time=travel).freeze()

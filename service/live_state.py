@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from models.errors import EdgerouteError, SnapshotFormatError
 from models.network import RoadNetwork
+from models.paths import check_snapshot
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
 
@@ -46,7 +47,8 @@ class LiveState:
         self.stale_after_s = float(stale_after_s)
         self._clock = clock
         self._latest: Snapshot | None = None
-        self._free_flow = Snapshot.free_flow(network)
+        self._free_flow = Snapshot.free_flow(network).freeze()
+        check_snapshot(network, self._free_flow)
         self._travel_times = TravelTimeSmoother(network)
         self._unreachable: str | None = None
         self._rejected = 0
@@ -69,7 +71,8 @@ class LiveState:
             )  # fmt: skip
             return False
         try:
-            smoothed = self._travel_times.update(snapshot)
+            smoothed = self._travel_times.update(snapshot)  # frozen: checked here, once, for every request
+            check_snapshot(self.network, smoothed)
         except SnapshotFormatError as exc:
             self._reject("broken", "ignoring a broken live-state snapshot, serving the last good one: %s", exc)
             return False

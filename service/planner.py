@@ -336,7 +336,7 @@ class Planner:
         node_x = torch.from_numpy(self.features.node_features(paths[0].source, paths[0].destination))
         with torch.inference_mode():
             if not self.incremental:
-                edge_attr = torch.from_numpy(self.features.edge_features(snapshot))
+                edge_attr = self.features.edge_attr(snapshot)
                 graph = GraphFeatures(node_x=node_x, edge_index=self.features.edge_index, edge_attr=edge_attr)
                 return model.qnet(graph, masks, candidate_x=candidate_x).tolist()
             edge_attr, base = self._base(model, snapshot, paths[0])
@@ -417,7 +417,7 @@ class Planner:
         rng = np.random.default_rng(0)
         checked = 0
         try:
-            edge_attr = torch.from_numpy(self.features.edge_features(snapshot))
+            edge_attr = self.features.edge_attr(snapshot)
             for _ in range(SMOKE_TEST_MAX_TRIES):
                 source, destination = (int(v) for v in rng.choice(net.num_junctions, size=2, replace=False))
                 try:
@@ -470,7 +470,7 @@ class Planner:
             if entry is not None and entry.snapshot_key == key and entry.qnet is model.qnet:
                 self._cache.move_to_end(model.ref)
                 return entry.edge_attr, entry.base
-        edge_attr = torch.from_numpy(self.features.edge_features(snapshot))
+        edge_attr = self.features.edge_attr(snapshot)
         graph = GraphFeatures(
             node_x=torch.from_numpy(self.features.node_features(path.source, path.destination)),
             edge_index=self.features.edge_index,

@@ -781,3 +781,28 @@ def test_ideal_time_is_the_least_free_flow_time_of_any_route_by_hand(hand) -> No
     with pytest.raises(RouteQueryError, match="out of range"):
         generator.ideal_time_from_edge(99, D)
     assert math.isinf(generator.ideal_time_from_edge(BD, C))
+
+
+def test_a_frozen_snapshot_is_checked_once_and_an_unfrozen_one_every_time(grid_network: RoadNetwork, monkeypatch: pytest.MonkeyPatch) -> None:
+    import models.paths
+
+    checks: list[int] = []
+    real = models.paths._check_snapshot
+    monkeypatch.setattr(models.paths, "_check_snapshot", lambda net, snap: (checks.append(1), real(net, snap))[1])
+    generator = CandidateGenerator(grid_network)
+    loose = Snapshot.free_flow(grid_network)
+    for _ in range(2):
+        generator.candidates(0, grid_network.num_junctions - 1, loose, 3)
+    assert len(checks) >= 2  # every call checks
+    checks.clear()
+    frozen = Snapshot.free_flow(grid_network).freeze()
+    first = generator.candidates(0, grid_network.num_junctions - 1, frozen, 3)
+    again = generator.candidates(0, grid_network.num_junctions - 1, frozen, 3)
+    assert len(checks) == 1
+    assert [p.edges.tolist() for p in first] == [p.edges.tolist() for p in again]
+    assert [p.eta_s for p in first] == [p.eta_s for p in generator.candidates(0, grid_network.num_junctions - 1, loose, 3)]
+    # A broken frozen snapshot is refused on every call, not cached as checked.
+    broken = dataclasses.replace(Snapshot.free_flow(grid_network), fingerprint="0" * 64).freeze()
+    for _ in range(2):
+        with pytest.raises(SnapshotMismatchError):
+            generator.candidates(0, grid_network.num_junctions - 1, broken, 3)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 
@@ -147,3 +148,27 @@ def test_corrupt_bytes_raise_snapshot_format_error(case: str) -> None:
     payload, message = corrupt_variants()[case]
     with pytest.raises(SnapshotFormatError, match=message):
         Snapshot.from_bytes(payload)
+
+
+def test_a_frozen_snapshot_is_final_and_keeps_what_is_derived_from_it() -> None:
+    occupancy = np.full(5, 0.25)
+    snap = make_snapshot()
+    snap.occupancy = occupancy
+    calls: list[int] = []
+
+    def compute() -> float:
+        calls.append(1)
+        return float(snap.occupancy.sum())
+
+    # Not frozen: computed on every call, since the arrays may still change.
+    assert snap.derived("total", compute) == snap.derived("total", compute) == 1.25 and len(calls) == 2
+    assert snap.freeze() is snap and snap.frozen
+    occupancy[:] = 1.0  # the caller's array: the frozen snapshot holds its own copy
+    assert snap.derived("total", compute) == snap.derived("total", compute) == 1.25 and len(calls) == 3
+    with pytest.raises(ValueError, match="read-only"):
+        snap.occupancy[0] = 0.5
+    with pytest.raises(AttributeError, match="frozen"):
+        snap.seq = 8
+    # A changed copy is a new, unfrozen snapshot with nothing derived yet.
+    copy = dataclasses.replace(snap, seq=8)
+    assert not copy.frozen and copy.derived("total", compute) == 1.25 and len(calls) == 4

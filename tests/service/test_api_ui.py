@@ -3,6 +3,8 @@ and what-if preference vectors on POST /v1/routes. The page itself runs in test_
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import re
 import signal
@@ -86,7 +88,7 @@ def test_the_state_stream_sends_edges_when_new_and_turns_stale_when_the_feed_sto
         free = Snapshot.free_flow(net, seq=7, sim_time=46800.0)
         occupancy = np.linspace(0, 0.5, net.num_edges)
         signal = np.where(net.signalised, SIGNAL_RED, -1)
-        assert live.publish(Snapshot(**{**free.__dict__, "occupancy": occupancy, "mean_speed": net.speed_limit / 2, "signal_state": signal}))
+        assert live.publish(dataclasses.replace(free, occupancy=occupancy, mean_speed=net.speed_limit / 2, signal_state=signal))
         first, second = _frames(server.url, 2)
         assert first["seq"] == 7 and not first["stale"] and first["live"] and first["reason"] is None
         assert len(first["occupancy_pct"]) == len(first["speed_pct"]) == len(first["signal"]) == net.num_edges

@@ -53,3 +53,23 @@ def test_a_broken_snapshot_does_not_silence_the_foreign_network_error(caplog: py
     assert "broken" in messages[0] and "occupancy" in messages[0]
     assert "run the bridge on the same scenario" in messages[1]
     assert state.rejected == 3 and state.latest is None
+
+
+def test_a_published_snapshot_is_checked_where_it_enters_and_never_per_request(monkeypatch: pytest.MonkeyPatch) -> None:
+    import models.paths
+    from models.paths import CandidateGenerator
+
+    net = two_edge_network()
+    state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0)
+    raw = Snapshot.free_flow(net, seq=1, sim_time=10.0)
+    checks: list[int] = []
+    real = models.paths._check_snapshot
+    monkeypatch.setattr(models.paths, "_check_snapshot", lambda n, s: (checks.append(1), real(n, s))[1])
+    assert state.publish(raw) and len(checks) == 1
+    latest = state.snapshot()
+    assert latest.frozen and latest is not raw and not raw.frozen
+    generator = CandidateGenerator(net)
+    for _ in range(3):
+        generator.candidates(0, net.num_junctions - 1, latest, 2)
+        models.paths.edge_costs(net, latest)
+    assert len(checks) == 1

@@ -9,6 +9,8 @@ and never downloads a browser.
 
 from __future__ import annotations
 
+import dataclasses
+
 import re
 import shutil
 import threading
@@ -44,7 +46,7 @@ def congested(net: RoadNetwork, seq: int) -> Snapshot:
     speed = net.speed_limit * (1 - occupancy)
     signal = np.where(net.signalised, np.where(np.arange(net.num_edges) % 2 == 0, SIGNAL_GREEN, SIGNAL_RED), -1)
     free = Snapshot.free_flow(net, seq=seq, sim_time=46800.0 + seq)
-    return Snapshot(**{**free.__dict__, "occupancy": occupancy, "mean_speed": speed, "travel_time": net.length / speed, "signal_state": signal})
+    return dataclasses.replace(free, occupancy=occupancy, mean_speed=speed, travel_time=net.length / speed, signal_state=signal)
 
 
 class Feed:
