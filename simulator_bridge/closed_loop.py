@@ -220,6 +220,9 @@ class Episode:
     teleports: int
     wall_s: float
     failures: list[str] = field(default_factory=list)
+    node: dict[str, Any] | None = None
+    """What the served node said it runs when it became ready (``/readyz`` checks: its models, its
+    route choice, k and load charge); None for SUMO's rerouting, which runs no node."""
 
     @property
     def key(self) -> tuple[str, int, float, str]:
@@ -324,12 +327,15 @@ def run_episode(
     tracker = TripTracker(outcomes)
     pending = list(demand.routed)  # by departure
     network = scenario.network
+    node: dict[str, Any] | None = None
     try:
         with simulation, ServiceProcess(env) as service:
             fleet = Fleet(simulation, service.url, VEHICLE_KEY, bus=bus, telemetry_period_s=config.telemetry_period_s,
                           apply_replans=policy in REPLANNING_POLICIES, sync_state=True)  # fmt: skip
             with fleet:
                 service.start(ready_timeout_s=120.0, on_wait=lambda: _warm(fleet, tracker, demand.window[0]))
+                ready = service.ready or {}
+                node = {k: ready[k] for k in ("models", "planner") if k in ready} or None
                 while simulation.sim_time < end_s:
                     while pending and pending[0].depart_s <= simulation.sim_time:
                         trip = pending.pop(0)
@@ -345,7 +351,7 @@ def run_episode(
                 _fleet_outcomes(fleet, outcomes)
     finally:
         bus.client.close()
-    return Episode(level, scale, seed, share, policy, end_s, list(outcomes.values()), tracker.teleports, time.monotonic() - started, failures)
+    return Episode(level, scale, seed, share, policy, end_s, list(outcomes.values()), tracker.teleports, time.monotonic() - started, failures, node)
 
 
 def _warm(fleet: Fleet, tracker: TripTracker, until_s: float) -> None:
@@ -563,6 +569,9 @@ def build_report(scenario: Scenario, config: ClosedLoopConfig, episodes: Sequenc
                     if peer != policy and group.get(peer):
                         versus[peer] = {"routed": paired(mine, group[peer]), "city": paired(mine, group[peer], routed_only=False)}
                 cell["versus"] = versus
+                # What the node ran (models, route choice, load charge), as each episode's node said.
+                nodes = [e.node for e in mine if e.node is not None]
+                cell["node"] = nodes[0] if nodes else None
                 cells.append(cell)
     return {
         "scenario": str(scenario.root),

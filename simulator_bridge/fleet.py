@@ -507,6 +507,8 @@ class ServiceProcess:
         self.env = {**os.environ, **env}
         self.process: subprocess.Popen[bytes] | None = None
         self._log: IO[bytes] | None = None
+        self.ready: dict[str, Any] | None = None
+        """The body of the answer that found the node ready (``/readyz``: its models and planner)."""
 
     def start(self, *, ready_timeout_s: float = 30.0, ready_path: str = "/readyz", on_wait: Callable[[], None] | None = None) -> "ServiceProcess":
         """Start and wait for readiness; ``on_wait`` runs between polls (e.g. to publish state)."""
@@ -523,6 +525,7 @@ class ServiceProcess:
                 try:
                     response = client.get(ready_path)
                     if response.status_code == 200:
+                        self.ready = response.json() if response.headers.get("content-type", "").startswith("application/json") else None
                         return self
                     last = f"{response.status_code} {response.text[:300]}"
                 except httpx.TransportError as exc:

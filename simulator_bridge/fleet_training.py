@@ -20,8 +20,9 @@ import math
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -42,6 +43,10 @@ from simulator_bridge.scenario import Scenario
 from simulator_bridge.simulation import Simulation
 
 FLEET_POLICIES = ("model", "greedy", "fastest")
+
+FutureUsage = Literal["all", "routed"]
+"""Whose remaining routes a snapshot's ``future_usage`` counts in a fleet episode: every running
+vehicle's (SUMO knows them all) or only the routed vehicles' (all that a node knows)."""
 
 
 @dataclass(frozen=True)
@@ -167,10 +172,13 @@ def run_fleet_episode(
     policy: Policy,
     policy_name: str,
     on_arrival: Callable[[FleetRequest, float], None] | None = None,
+    future_usage: FutureUsage = "all",
 ) -> FleetEpisode:
     """One episode: route the share ``share`` of the window's trips with ``policy`` at their
     departure; ``on_arrival(request, trip_time_s)`` sees every routed trip once, when it arrives
-    or, for one still driving, at the drain limit. ``features`` None skips the model inputs."""
+    or, for one still driving, at the drain limit. ``features`` None skips the model inputs.
+    ``future_usage`` "routed" plans on snapshots whose ``future_usage`` counts only the routed
+    vehicles' routes (what a node knows), "all" on SUMO's count of every vehicle's."""
     network = scenario.network
     config = ClosedLoopConfig(period=period, shares=(share,), window_s=window_s, drain_s=drain_s)
     demand = episode_demand(scenario, config, scale, seed, share)
@@ -201,6 +209,8 @@ def run_fleet_episode(
                 tracker.after_step()
                 now = sim.sim_time
                 snapshot = smoother.update(sim.read_snapshot())
+                if future_usage == "routed" and pending and pending[0].depart_s <= now:
+                    snapshot = replace(snapshot, future_usage=sim.future_usage_of(routed_ids)).freeze()
                 while pending and pending[0].depart_s <= now:
                     trip = pending.pop(0)
                     source = int(network.edge_from[network.edge_index[trip.edges[0]]])
@@ -341,10 +351,12 @@ def compare(
     drain_s: float = 600.0,
     load_charge_s: float = 0.6,
     policy_names: Sequence[str] = FLEET_POLICIES,
+    future_usage: FutureUsage = "all",
     log: Callable[[str], None] = print,
 ) -> list[dict]:
     """Every policy on the same in-process episodes: ``model`` (``bundle``'s Q-values) and ``greedy``
-    on the load-charged candidates, ``fastest`` on the live state alone (the peer)."""
+    on the load-charged candidates, ``fastest`` on the live state alone (the peer).
+    ``future_usage``: whose routes the charge and the model see (``run_fleet_episode``)."""
     network = scenario.network
     weights = bundle.manifest.weights()
     agent = DQNAgent(DQNConfig(), QNetConfig.from_dict(bundle.manifest.architecture))
@@ -360,7 +372,7 @@ def compare(
                     result = run_fleet_episode(
                         scenario, period, scale=scale, share=share, seed=seed, window_s=window_s, drain_s=drain_s,
                         generator=plain if name == "fastest" else charged, features=features if name == "model" else None,
-                        weights=weights, k=bundle.manifest.k, policy=chosen[name], policy_name=name,
+                        weights=weights, k=bundle.manifest.k, policy=chosen[name], policy_name=name, future_usage=future_usage,
                     )  # fmt: skip
                     rows.append(result.summary())
                     log(json.dumps(rows[-1]))
@@ -425,13 +437,19 @@ def record_heavy_scale(scenario: Scenario, period: str, record: dict) -> None:
 
 def recorded_heavy_scale(scenario: Scenario, period: str) -> float:
     """The heavy scale ``edgeroute fleet heavy`` recorded for ``period``; TrainConfigError when none is."""
+    return float(recorded_heavy(scenario, period)["heavy_scale"])
+
+
+def recorded_heavy(scenario: Scenario, period: str) -> dict:
+    """The whole record of ``fleet heavy`` for ``period`` (its scale, and the window and drain it
+    was found with); TrainConfigError when there is none."""
     record = scenario.meta.get("periods", {}).get(period, {}).get("heavy")
     if not record:
         raise TrainConfigError(
             f"scenario {scenario.root} has no heavy demand level for period {period!r}: run "
             f"`edgeroute fleet heavy --scenario {scenario.root} --period {period}`, or pass --levels NAME=SCALE,..."
         )
-    return float(record["heavy_scale"])
+    return record
 
 
 def summarise_compare(rows: Sequence[dict], baseline: str = "fastest") -> list[dict]:

@@ -14,7 +14,7 @@ Design notes: docs/architecture.md#simulator-bridge-simulation
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Container, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -657,6 +657,17 @@ class Simulation:
             return {v: (libsumo.vehicle.getRouteID(v), libsumo.vehicle.getRouteIndex(v)) for v in libsumo.vehicle.getIDList()}
         route_var, index_var = VEHICLE_VARIABLES
         return {v: (r[route_var], r[index_var]) for v, r in libsumo.vehicle.getAllSubscriptionResults().items()}
+
+    def future_usage_of(self, vehicle_ids: Container[str]) -> np.ndarray:
+        """(E,) int32 ``future_usage`` counting only the running vehicles in ``vehicle_ids``: what a
+        node that knows only the routes it gave out would see (call after ``read_snapshot``)."""
+        usage = np.zeros(self.network.num_edges, dtype=np.int32)
+        for vehicle_id, (route_id, route_index) in self._vehicle_routes().items():
+            if vehicle_id in vehicle_ids:
+                # As the snapshot counts: each edge still ahead of the vehicle once (not the current one).
+                ahead = self._route_entry(route_id, vehicle_id).last_occurrence[route_index + 1 :]
+                usage[ahead[ahead >= 0]] += 1
+        return usage
 
     def _read_vehicles(self) -> tuple[np.ndarray, np.ndarray]:
         """Future usage per edge, and which edges may hold a vehicle or a vehicle's tail."""

@@ -67,8 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shares", type=_floats, default=(0.1, 0.3, 0.6, 1.0), help="routed shares p, each in (0, 1]")
     p.add_argument("--policies", default=",".join(POLICIES), help=f"comma-separated, from {', '.join(POLICIES)}")
     p.add_argument("--seeds", type=_seeds, default=(5000,), help="FIRST-LAST or a list (default 5000)")
-    p.add_argument("--window-s", type=float, default=1200.0, help="trips departing this long from the reference time are evaluated")
-    p.add_argument("--drain-s", type=float, default=600.0, help="simulated time after the window for trips to arrive")
+    p.add_argument("--window-s", type=float, help="trips departing this long from the reference time are evaluated "
+                   "(default: the window the recorded heavy level was found with, without --levels; else 1200)")  # fmt: skip
+    p.add_argument("--drain-s", type=float, help="simulated time after the window for trips to arrive (default: as --window-s; else 600)")
     p.add_argument("--telemetry-period-s", type=float, default=5.0)
     p.add_argument("--background-rerouting", type=float, default=0.0, help="share of background trips with SUMO's rerouting device")
     p.add_argument("--service-env", action="append", default=[], metavar="NAME=VALUE", help="a setting of the served node (repeatable)")
@@ -105,6 +106,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seeds", type=_seeds, default=tuple(range(5010, 5016)))
     c.add_argument("--policies", default="model,greedy,fastest", help="comma-separated, from model, greedy, fastest")
     c.add_argument("--load-charge-s", type=float, default=0.6, help="the load charge of model and greedy (0: the live state alone)")
+    c.add_argument("--future-usage", choices=("all", "routed"), default="all",
+                   help="whose remaining routes the charge and the model see: every vehicle's (SUMO's count) or the routed ones' (what a node knows)")  # fmt: skip
     c.set_defaults(handler=_compare)
 
 
@@ -148,14 +151,19 @@ def _evaluate(args: argparse.Namespace) -> int:
         env[name] = value
     scenario = Scenario.load(args.scenario)
     levels = args.levels
+    window_s, drain_s = args.window_s, args.drain_s
     if levels is None:
-        from simulator_bridge.fleet_training import recorded_heavy_scale
+        from simulator_bridge.fleet_training import recorded_heavy
 
-        levels = {"calibrated": 1.0, "heavy": recorded_heavy_scale(scenario, args.period)}
+        # The heavy level holds for the window it was found with: a longer one piles up more traffic.
+        record = recorded_heavy(scenario, args.period)
+        levels = {"calibrated": 1.0, "heavy": float(record["heavy_scale"])}
+        window_s = float(record["window_s"]) if window_s is None else window_s
+        drain_s = float(record["drain_s"]) if drain_s is None else drain_s
     config = ClosedLoopConfig(
         period=args.period, levels=levels, shares=args.shares, seeds=args.seeds,
         policies=tuple(p.strip() for p in args.policies.split(",") if p.strip()),
-        window_s=args.window_s, drain_s=args.drain_s, telemetry_period_s=args.telemetry_period_s,
+        window_s=1200.0 if window_s is None else window_s, drain_s=600.0 if drain_s is None else drain_s, telemetry_period_s=args.telemetry_period_s,
         background_rerouting_share=args.background_rerouting, service_env=env,
     )  # fmt: skip
     if not args.bundles.is_dir() or not any(args.bundles.glob("*.bundle")):
@@ -221,7 +229,7 @@ def _compare(args: argparse.Namespace) -> int:
         raise EdgerouteError(f"--policies {args.policies!r}: choose from {', '.join(FLEET_POLICIES)}")
     bundle = _generic_bundle(args.bundle, scenario)
     rows = compare(scenario, bundle, period=args.period, scales=args.scales, shares=args.shares, seeds=args.seeds, policy_names=names,
-        load_charge_s=args.load_charge_s,
+        load_charge_s=args.load_charge_s, future_usage=args.future_usage,
     )
     cells = summarise_compare(rows)
     write_atomic(args.out, json.dumps({"command": " ".join(sys.argv), "bundle": str(args.bundle), "cells": cells, "episodes": rows}, indent=1) + "\n")

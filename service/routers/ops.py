@@ -121,6 +121,11 @@ def readiness(resources: Resources) -> tuple[bool, list[str], dict[str, Any]]:
         "models": [m.ref for m in models.models],
         "state": {"seq": int(view.snapshot.seq), "age_s": round(view.age_s, 3), "stale": view.stale, "live": view.live},
         "stores": resources.stores.backend,
+        "planner": {
+            "route_choice": resources.planner.choice,
+            "k": resources.planner.k,
+            "load_charge_s": resources.planner.generator.settings.load_charge_s,
+        },
     }
     return not reasons, reasons, checks
 

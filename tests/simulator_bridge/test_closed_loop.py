@@ -145,6 +145,9 @@ def test_a_short_closed_loop_run_applies_replans_and_writes_a_complete_report(
     assert "sumo-rerouting" in cells["model"]["versus"] and set(POLICIES) >= set(cells)
     assert "| 0.1 | model |" in (tmp_path / "report.md").read_text() and "not served" not in (tmp_path / "report.md").read_text()
     assert all(c["failures"] == 0 and c["routed"]["served_share"] == 1.0 for c in report["cells"])
+    # The report says what each node ran; SUMO's rerouting runs none.
+    assert cells["model"]["node"]["planner"]["route_choice"] == "model" and cells["fastest"]["node"]["planner"]["load_charge_s"] == 0.0
+    assert cells["model"]["node"]["planner"]["load_charge_s"] > 0 and cells["model"]["node"]["models"] and cells["sumo-rerouting"]["node"] is None
     # Resumed: every episode comes from the journal, none runs again, and the report is the same.
     import simulator_bridge.closed_loop as closed_loop
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import math
 from pathlib import Path
@@ -127,6 +129,19 @@ def test_heavy_is_the_last_scale_at_which_nine_in_ten_fastest_vehicles_arrive(
     record_heavy_scale(Scenario.load(copy), "evening", record)
     assert recorded_heavy_scale(Scenario.load(copy), "evening") == 1.2
     assert not list(copy.glob("*.tmp*"))
+    # `fleet evaluate` without --levels runs the level with the window and drain it was found with.
+    import service.commands.fleet as fleet_command
+    import simulator_bridge.closed_loop as closed_loop
+    from service.cli import main
+
+    configs: list = []
+    monkeypatch.setattr(closed_loop, "evaluate_closed_loop", lambda scenario, config, out, **kw: configs.append(config))
+    monkeypatch.setattr(fleet_command, "throwaway_redis", contextlib.nullcontext)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "report.md").write_text("")
+    args = ["fleet", "evaluate", "--scenario", str(copy), "--bundles", str(REPO / "bundles" / "default"), "--out", str(tmp_path / "out")]
+    assert main(args) == 0 and main([*args, "--window-s", "300"]) == 0
+    assert [(c.levels["heavy"], c.window_s, c.drain_s) for c in configs] == [(1.2, 600.0, 600.0), (1.2, 300.0, 600.0)]
     with pytest.raises(TrainConfigError, match="already gridlocks"):
         monkeypatch.setitem(arrived_at, 1.0, 0.5)
         search_heavy_scale(scenario, "evening", seeds=(1,), scales=(1.0, 1.1), log=lambda _: None)

@@ -133,6 +133,15 @@ def test_snapshot_agrees_with_libsumo_getters(scenario: Scenario) -> None:
         for seconds in (1, 1, 3, 7, 20, 40):
             sim.step(seconds)
             assert_matches_getters(sim.read_snapshot(), scenario)
+        # The usage of some vehicles only: all of them is the snapshot's count, one is its route ahead.
+        every = sim.read_snapshot().future_usage
+        running = list(libsumo.vehicle.getIDList())
+        assert np.array_equal(sim.future_usage_of(set(running)), every) and sim.future_usage_of(set()).sum() == 0
+        one = running[0]
+        ahead = libsumo.vehicle.getRoute(one)[libsumo.vehicle.getRouteIndex(one) + 1 :]
+        expected = np.zeros(scenario.network.num_edges, dtype=np.int64)
+        expected[[scenario.network.edge_index[e] for e in set(ahead)]] = 1
+        assert np.array_equal(sim.future_usage_of({one}), expected)
 
 
 def test_time_to_green_matches_when_the_light_turns_green(scenario: Scenario) -> None:
