@@ -3,7 +3,7 @@
 Checked on every telemetry message and new snapshot; one that fires makes the service plan again
 from the vehicle's current edge (``Planner.plan_from_edge``) and push it with a ``ReplanReason``.
 
-* deviation (``deviated``): the vehicle reports an edge off the trip's ``"edges"`` (junction
+* deviation (``deviated``): the vehicle reports an edge off the trip's ``edges`` (junction
   interiors, ids starting with ``":"``, and unknown positions are not deviations);
 * ETA (``eta_degraded``): the remaining edges walked in time (``models.paths.timed_route``)
   give ETA > ideal × (1 + margin) and ETA > planned ETA × (1 + margin) (planned: summed ``edge_times``);
@@ -29,6 +29,7 @@ from models.preferences import ATTRIBUTES, VOCABULARY, edge_attribute_codes
 from models.profiling import DriverProfile
 from models.snapshot import Snapshot
 from service.settings import DEFAULT_REPLAN_ETA_MARGIN
+from service.stores.base import TripRecord
 
 DEFAULT_ETA_MARGIN = DEFAULT_REPLAN_ETA_MARGIN
 """ETA margin used when the caller gives none: the service's default (``service.settings``)."""
@@ -42,11 +43,10 @@ class ReplanReason(str, enum.Enum):
     ETA = "eta"
 
 
-def _trip_edges(trip: Mapping[str, Any]) -> list[str]:
-    edges = trip.get("edges") if isinstance(trip, Mapping) else None
-    if not isinstance(edges, (list, tuple)) or not edges or not all(isinstance(e, str) for e in edges):
+def _trip_edges(trip: TripRecord) -> list[str]:
+    if not trip.edges:
         raise RouteQueryError("a trip needs 'edges': the non-empty list of SUMO edge ids of its planned route")
-    return list(edges)
+    return list(trip.edges)
 
 
 def is_internal_edge(edge_id: str) -> bool:
@@ -54,7 +54,7 @@ def is_internal_edge(edge_id: str) -> bool:
     return edge_id.startswith(":")
 
 
-def deviated(trip: Mapping[str, Any], current_edge: str | None) -> bool:
+def deviated(trip: TripRecord, current_edge: str | None) -> bool:
     """Whether the vehicle is on an edge its planned route does not use (module docstring)."""
     edges = _trip_edges(trip)
     if current_edge is None or is_internal_edge(current_edge):
@@ -62,7 +62,7 @@ def deviated(trip: Mapping[str, Any], current_edge: str | None) -> bool:
     return current_edge not in edges
 
 
-def remaining_edges(trip: Mapping[str, Any], current_edge: str, *, start_at: int = 0) -> list[str]:
+def remaining_edges(trip: TripRecord, current_edge: str, *, start_at: int = 0) -> list[str]:
     """The trip's edges from ``current_edge`` on (its first occurrence at or after ``start_at``,
     for routes that pass one edge twice); RouteQueryError when the vehicle is off the route."""
     edges = _trip_edges(trip)
@@ -76,15 +76,13 @@ def remaining_edges(trip: Mapping[str, Any], current_edge: str, *, start_at: int
     return edges[position:]
 
 
-def planned_remaining_eta(trip: Mapping[str, Any], remaining: Sequence[str]) -> float | None:
+def planned_remaining_eta(trip: TripRecord, remaining: Sequence[str]) -> float | None:
     """The seconds ``remaining`` (a tail of the trip's edges) cost at plan time, from the trip's
     ``edge_times``; None when the trip carries none."""
-    times = trip.get("edge_times")
-    if times is None:
+    times = trip.edge_times
+    if not times:
         return None
     edges = _trip_edges(trip)
-    if not isinstance(times, (list, tuple)) or len(times) != len(edges):
-        raise RouteQueryError(f"trip 'edge_times' must list one number per route edge ({len(edges)}), got {times!r:.80}")
     if len(remaining) > len(edges) or list(edges[len(edges) - len(remaining):]) != list(remaining):
         raise RouteQueryError("the remaining edges must be the tail of the trip's route; take them from remaining_edges")
     return float(sum(float(t) for t in times[len(edges) - len(remaining):]))

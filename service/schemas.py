@@ -142,6 +142,27 @@ class TripRef(_Response):
     """False when the trip store could not be reached; the route is still valid."""
 
 
+class TripPublic(_Response):
+    """A vehicle's current trip: its latest plan (``service.stores.base.TripRecord``)."""
+
+    vehicle_id: str
+    plan_id: int
+    edges: list[str]
+    edge_times: list[float]
+    """Seconds per edge of the ETA walk at plan time (what ETA re-plans compare against)."""
+    driver_id: str | None
+    destination: str
+    """The destination junction id."""
+    reason: str
+    """Why this plan was made: "initial" (a route request), or a re-plan's reason (deviation, eta, behaviour)."""
+    model: str
+    """The bundle that chose it, as id@version."""
+    planned_seq: int
+    """The snapshot seq it was planned on."""
+    updated_at: float
+    """Unix seconds when it was planned."""
+
+
 class RoutePublic(_Response):
     """A planned route with everything that went into choosing it."""
 

@@ -21,7 +21,7 @@ from service.errors import ProblemError
 from service.live_state import StateView
 from service.planner import RoutePlan
 from service.schemas import XY, LonLat, RouteCreate
-from service.stores.base import ProfileStore, TripStore, bounded
+from service.stores.base import ProfileStore, TripRecord, TripStore, bounded
 
 if TYPE_CHECKING:  # service.vehicles imports this module
     from service.vehicles import VehicleRuntime
@@ -144,21 +144,20 @@ def route_public(
 
 def make_trip(
     vehicle_id: str, driver_id: str | None, destination: int, plan: RoutePlan, plan_id: int, reason: str, network: RoadNetwork, seq: int
-) -> dict[str, Any]:
+) -> TripRecord:
     """The trip record a TripStore keeps (``service.replan`` reads ``edges`` and ``edge_times``)."""
-    now = time.time()
-    return {
-        "vehicle_id": vehicle_id,
-        "driver_id": driver_id,
-        "destination": network.junction_ids[destination],
-        "edges": plan.edges,
-        "edge_times": plan.edge_times,
-        "plan_id": plan_id,
-        "reason": reason,
-        "model": f"{plan.model['id']}@{plan.model['version']}",
-        "planned_seq": seq,
-        "updated_at": now,
-    }
+    return TripRecord(
+        vehicle_id=vehicle_id,
+        plan_id=plan_id,
+        edges=tuple(plan.edges),
+        edge_times=tuple(plan.edge_times),
+        driver_id=driver_id,
+        destination=network.junction_ids[destination],
+        reason=reason,
+        model=f"{plan.model['id']}@{plan.model['version']}",
+        planned_seq=seq,
+        updated_at=time.time(),
+    )
 
 
 def plan_message(vehicle_id: str, plan_id: int, reason: str, route: dict[str, Any]) -> dict[str, Any]:

@@ -35,7 +35,7 @@ from service import replan
 from service.cancellation import raise_if_cancelling
 from service.errors import ProblemError
 from service.schemas import XY, LonLat, TelemetryCreate
-from service.stores.base import TripStore, bounded
+from service.stores.base import TripRecord, TripStore, bounded
 from service.trips import effective_preference, junction_location, make_trip, no_trip, plan_message, route_public
 
 if TYPE_CHECKING:  # service.deps imports this module
@@ -92,7 +92,7 @@ class EdgeLocator:
         return best, best_d
 
 
-async def read_trip(trips: TripStore, vehicle_id: str, timeout_s: float) -> dict[str, Any]:
+async def read_trip(trips: TripStore, vehicle_id: str, timeout_s: float) -> TripRecord:
     """The vehicle's stored trip; 404 problem when it has none."""
     trip = await bounded(trips.get(vehicle_id), timeout_s)
     if trip is None:
@@ -183,17 +183,17 @@ class VehicleRuntime:
             if users[0] == 0:
                 del self._locks[vehicle_id]
 
-    async def _trip(self, vehicle_id: str) -> dict[str, Any]:
+    async def _trip(self, vehicle_id: str) -> TripRecord:
         resources = self._resources()
         return await read_trip(resources.stores.trips, vehicle_id, 2 * resources.settings.redis_timeout_s)
 
-    def _state(self, vehicle_id: str, trip: dict[str, Any]) -> _VehicleState:
+    def _state(self, vehicle_id: str, trip: TripRecord) -> _VehicleState:
         state = self._states.get(vehicle_id)
         if state is not None:
             self._states.move_to_end(vehicle_id)
-        if state is None or state.plan_id != int(trip.get("plan_id", 0)):
+        if state is None or state.plan_id != trip.plan_id:
             previous = state
-            state = _VehicleState(plan_id=int(trip.get("plan_id", 0)), driver_id=trip.get("driver_id"))
+            state = _VehicleState(plan_id=trip.plan_id, driver_id=trip.driver_id)
             if previous is not None and previous.driver_id == state.driver_id:
                 # A re-plan continues the same drive: keep the behaviour window and the profile.
                 state.estimator, state.profile, state.profile_loaded = previous.estimator, previous.profile, previous.profile_loaded
@@ -246,7 +246,7 @@ class VehicleRuntime:
         else:
             assert isinstance(position, XY)
             x, y = position.x, position.y
-        prefer = {network.edge_index[e] for e in trip.get("edges", ()) if e in network.edge_index}
+        prefer = {network.edge_index[e] for e in trip.edges if e in network.edge_index}
         index, distance = self.locator.locate(x, y, prefer)
         if distance > MAX_SNAP_DISTANCE_M:
             raise ProblemError(422, f"the position is {distance:.0f} m from the nearest road of this network", slug="off-network")
@@ -298,7 +298,7 @@ class VehicleRuntime:
         if edge is None:
             return result  # inside a junction: between two route edges
         state.last_edge = edge_id
-        edges: list[str] = list(trip["edges"])
+        edges: list[str] = list(trip.edges)
         result["arrived"] = edge_id == edges[-1]
         view = resources.live.view()
         reason: replan.ReplanReason | None = None
@@ -308,7 +308,7 @@ class VehicleRuntime:
         else:
             position = edges.index(edge_id, state.position) if edge_id in edges[state.position :] else edges.index(edge_id)
             state.position = position
-            profile = await self._profile(state, trip.get("driver_id"))
+            profile = await self._profile(state, trip.driver_id)
             derived = (profile or {}).get("derived")
             road = replan.road_attributes(network, view.snapshot, edge)
             diverging = replan.behaviour_diverges(state.estimator, derived, road) if derived else False
@@ -324,7 +324,7 @@ class VehicleRuntime:
                 result.update(replanned=True, reason=reason.value, plan=message)
         return result
 
-    def _eta_due(self, trip: dict[str, Any], state: _VehicleState, remaining: list[str], view: Any) -> bool:
+    def _eta_due(self, trip: TripRecord, state: _VehicleState, remaining: list[str], view: Any) -> bool:
         settings = self._resources().settings
         if time.time() - state.last_eta_replan < settings.replan_cooldown_s:
             return False
@@ -334,7 +334,7 @@ class VehicleRuntime:
     async def _replan(
         self,
         vehicle_id: str,
-        trip: dict[str, Any],
+        trip: TripRecord,
         state: _VehicleState,
         edge: int,
         reason: replan.ReplanReason,
@@ -346,8 +346,8 @@ class VehicleRuntime:
         when the new route is faster by ``replan_min_gain`` (``replan.faster_enough``)."""
         resources = self._resources()
         network = resources.network
-        destination = network.junction(trip["destination"])
-        profile = await self._profile(state, trip.get("driver_id"))
+        destination = network.junction(trip.destination)
+        profile = await self._profile(state, trip.driver_id)
         try:
             plan = resources.planner.plan_from_edge(
                 edge, destination, view.snapshot, resources.watcher.current,
@@ -368,7 +368,7 @@ class VehicleRuntime:
         target = junction_location(network, destination)
         route = route_public(plan, source, target, view, [])
         route["trip"] = {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": True}
-        new_trip = make_trip(vehicle_id, trip.get("driver_id"), destination, plan, plan_id, reason.value, network, int(view.snapshot.seq))
+        new_trip = make_trip(vehicle_id, trip.driver_id, destination, plan, plan_id, reason.value, network, int(view.snapshot.seq))
         if not await bounded(trips.put(vehicle_id, new_trip), timeout):
             # A newer plan (another sample's re-plan, or a new route) was stored meanwhile; pushing
             # this one would send the vehicle a plan that is not its trip.
@@ -392,12 +392,12 @@ class VehicleRuntime:
             async with self._lock(vehicle_id):
                 try:
                     trip = await bounded(resources.stores.trips.get(vehicle_id), 2 * resources.settings.redis_timeout_s)
-                    if trip is None or int(trip.get("planned_seq", -1)) >= int(view.snapshot.seq):
+                    if trip is None or trip.planned_seq >= int(view.snapshot.seq):
                         continue  # no trip, or planned on this snapshot already (maybe by another worker)
                     state = self._state(vehicle_id, trip)
                     if state.arrived:
                         continue
-                    edges = list(trip["edges"])
+                    edges = list(trip.edges)
                     current = state.last_edge if state.last_edge in edges else edges[0]
                     position = edges.index(current, min(state.position, len(edges) - 1)) if current in edges[state.position :] else edges.index(current)
                     remaining = edges[position:]

@@ -24,7 +24,7 @@ from service.cancellation import raise_if_cancelling
 from service.deps import OperatorAuth, PushDep, SettingsDep, TripsDep, VehicleAuth, VehiclesDep, authenticate, resources_of
 from service.errors import ProblemError, problem_body, status_of
 from service.ownership import hold_vehicle, use_vehicle
-from service.schemas import ID_PATTERN, TelemetryCreate, TelemetryPublic
+from service.schemas import ID_PATTERN, TelemetryCreate, TelemetryPublic, TripPublic
 from service.errors import SubscriptionDroppedError
 from service.stores.base import bounded
 from service.vehicles import VehicleRuntime, read_trip
@@ -47,14 +47,14 @@ async def post_telemetry(
     return await vehicles.telemetry(vehicle_id, body)
 
 
-@router.get("/vehicles/{vehicle_id}/trip", summary="The vehicle's current trip (its latest plan)")
+@router.get("/vehicles/{vehicle_id}/trip", response_model=TripPublic, summary="The vehicle's current trip (its latest plan)")
 async def get_trip(vehicle_id: VehicleIdPath, principal: VehicleAuth, trips: TripsDep, settings: SettingsDep) -> dict[str, Any]:
     """The stored trip: destination, route edges and their planned times, plan id and reason.
 
     A vehicle that reconnects reads this to learn the plan it may have missed.
     """
     await use_vehicle(principal, trips, vehicle_id, settings, register=False)
-    return await read_trip(trips, vehicle_id, 2 * settings.redis_timeout_s)
+    return (await read_trip(trips, vehicle_id, 2 * settings.redis_timeout_s)).to_dict()
 
 
 @router.delete(

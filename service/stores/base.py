@@ -2,8 +2,8 @@
 pass the same contract tests (tests/service/test_stores.py, parametrised over both).
 
 All methods are async: on Redis they do network I/O with explicit timeouts; the memory versions
-keep the same semantics inside one process (embedded mode, tests). Values are plain JSON-able dicts
-or bytes so that both implementations store exactly the same thing.
+keep the same semantics inside one process (embedded mode, tests). Values are typed records (a
+trip is a ``TripRecord``), plain JSON-able dicts or bytes, stored as the same JSON by both.
 
 Failures of the backend raise ``StoreUnavailableError`` (Redis down or timing out), so the API can
 answer 503 problem+json, or degrade, instead of a 500.
@@ -22,7 +22,7 @@ import hashlib
 import json
 import math
 from collections.abc import AsyncIterator, Awaitable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Protocol, TypeVar
 
 from models.keys import job_key
@@ -51,14 +51,6 @@ def encode_json(value: Any, what: str) -> str:
         return json.dumps(value, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{what} is not storable as strict JSON ({exc}); use plain dicts, lists, str, finite numbers") from None
-
-
-def trip_plan_id(vehicle_id: str, trip: dict[str, Any]) -> int:
-    """The trip's ``plan_id`` (an integer >= 0); ValueError otherwise (both stores order trips by it)."""
-    plan_id = trip.get("plan_id") if isinstance(trip, dict) else None
-    if isinstance(plan_id, bool) or not isinstance(plan_id, int) or plan_id < 0:
-        raise ValueError(f"trip of vehicle {vehicle_id!r} needs an integer plan_id >= 0 (TripStore.next_plan_id), got {plan_id!r}")
-    return plan_id
 
 
 def check_id(value: str, what: str) -> str:
@@ -237,18 +229,60 @@ class VehicleOwner:
         return cls(key_id=str(data["key_id"]), driver_id=data.get("driver_id"))
 
 
+@dataclass(frozen=True)
+class TripRecord:
+    """A vehicle's trip as a TripStore keeps it: its current plan, which re-plans compare against.
+
+    ``destination`` is a junction id, ``edges`` the planned route's edge ids with their
+    ``edge_times`` (the ETA walk's per-edge seconds), ``model`` the bundle ref that chose it, and
+    ``planned_seq`` the snapshot it was planned on. ValueError names a field that is wrong.
+    """
+
+    vehicle_id: str
+    plan_id: int
+    edges: tuple[str, ...]
+    edge_times: tuple[float, ...] = ()
+    driver_id: str | None = None
+    destination: str = ""
+    reason: str = ""
+    model: str = ""
+    planned_seq: int = 0
+    updated_at: float = 0.0
+
+    def __post_init__(self) -> None:
+        plan_id = self.plan_id
+        if isinstance(plan_id, bool) or not isinstance(plan_id, int) or plan_id < 0:
+            raise ValueError(f"trip of vehicle {self.vehicle_id!r} needs an integer plan_id >= 0 (TripStore.next_plan_id), got {plan_id!r}")
+        object.__setattr__(self, "edges", tuple(str(e) for e in self.edges))
+        object.__setattr__(self, "edge_times", tuple(float(t) for t in self.edge_times))
+        if self.edge_times and len(self.edge_times) != len(self.edges):
+            raise ValueError(f"trip of vehicle {self.vehicle_id!r} has {len(self.edge_times)} edge_times for {len(self.edges)} edges")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The record as plain JSON types (``TripPublic``'s fields, and what the stores write)."""
+        data = asdict(self)
+        data["edges"], data["edge_times"] = list(self.edges), list(self.edge_times)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TripRecord":
+        """The record ``to_dict`` wrote; unknown keys are ignored (a record of a later version)."""
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in known})
+
+
 class TripStore(Protocol):
     """A vehicle's current trip: its planned route, plan id, driver and destination; and its owner."""
 
-    async def get(self, vehicle_id: str) -> dict[str, Any] | None: ...
+    async def get(self, vehicle_id: str) -> TripRecord | None: ...
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
+    async def put(self, vehicle_id: str, trip: TripRecord) -> bool:
         """Store ``trip`` unless the stored trip has a higher ``plan_id``; True when stored.
 
         Plans are made concurrently (two requests, or workers, for one vehicle), and the slower
         writer may hold the older plan id: comparing and writing in one step keeps the newest plan
         the vehicle's trip. An equal plan id replaces (a retried write). ValueError when ``trip``
-        has no integer ``plan_id`` >= 0.
+        is not strict JSON (a NaN edge time).
         """
         ...
 

@@ -23,12 +23,12 @@ from models.keys import vehicle_owner_key
 from service.errors import BundleConflictError, SubscriptionDroppedError, UnknownBundleError
 from service.stores.base import (
     BundleRecord,
+    TripRecord,
     VehicleOwner,
     check_id,
     check_job_id,
     encode_json,
     ttl_seconds,
-    trip_plan_id,
 )
 
 DEFAULT_PUSH_QUEUE_SIZE = 32
@@ -70,14 +70,14 @@ class MemoryTripStore:
         self._trips = ExpiringTexts(clock)
         self._plan_ids = ExpiringTexts(clock)
 
-    async def get(self, vehicle_id: str) -> dict[str, Any] | None:
+    async def get(self, vehicle_id: str) -> TripRecord | None:
         text = self._trips.get(check_id(vehicle_id, "vehicle id"))
-        return None if text is None else json.loads(text)
+        return None if text is None else TripRecord.from_dict(json.loads(text))
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
+    async def put(self, vehicle_id: str, trip: TripRecord) -> bool:
         check_id(vehicle_id, "vehicle id")
-        text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
-        plan_id = trip_plan_id(vehicle_id, trip)
+        text = encode_json(trip.to_dict(), f"trip of vehicle {vehicle_id!r}")
+        plan_id = trip.plan_id
         # No await from the comparison to the write: atomic among the loop's tasks, like the Redis script.
         stored = self._trips.get(vehicle_id)
         if stored is not None and json.loads(stored).get("plan_id", -1) > plan_id:

@@ -48,11 +48,11 @@ from service.cancellation import raise_if_cancelling
 from service.errors import BundleConflictError, StoreUnavailableError, UnknownBundleError
 from service.stores.base import (
     BundleRecord,
+    TripRecord,
     VehicleOwner,
     check_id,
     encode_json,
     ttl_seconds,
-    trip_plan_id,
 )
 from service.stores.memory import DEFAULT_PUSH_QUEUE_SIZE, LocalFanoutHub, check_poll
 
@@ -218,14 +218,14 @@ class RedisTripStore:
     def _trip(self, vehicle_id: str) -> str:
         return trip_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
 
-    async def get(self, vehicle_id: str) -> dict[str, Any] | None:
+    async def get(self, vehicle_id: str) -> TripRecord | None:
         text = await self._backend.call(self._backend.client.get(self._trip(vehicle_id)))
-        return None if text is None else json.loads(text)
+        return None if text is None else TripRecord.from_dict(json.loads(text))
 
-    async def put(self, vehicle_id: str, trip: dict[str, Any]) -> bool:
+    async def put(self, vehicle_id: str, trip: TripRecord) -> bool:
         key = self._trip(vehicle_id)
-        text = encode_json(trip, f"trip of vehicle {vehicle_id!r}")
-        plan_id = trip_plan_id(vehicle_id, trip)
+        text = encode_json(trip.to_dict(), f"trip of vehicle {vehicle_id!r}")
+        plan_id = trip.plan_id
         # One script: another worker's write cannot land between the comparison and this one.
         stored = await self._backend.call(self._put_script(keys=[key], args=[text, plan_id, self._trip_ttl]))
         return stored == 1

@@ -9,6 +9,7 @@ import numpy as np
 
 from models.snapshot import Snapshot
 from service.deps import get_profiles, get_trips
+from service.stores.base import TripRecord
 from tests.metrics_text import metric_sample
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
@@ -201,7 +202,7 @@ def test_a_hanging_store_still_answers_with_the_generic_model(api: Api) -> None:
 def test_a_route_planned_with_an_older_plan_id_does_not_replace_the_newer_trip(api: Api) -> None:
     # Another request (or worker) stored plan 100 while this one held an older id: that one stays.
     assert start_trip(api, "car-5")["trip"] == {"vehicle_id": "car-5", "plan_id": 1, "registered": True}
-    newer = {"vehicle_id": "car-5", "plan_id": 100, "edges": [], "reason": "initial"}
+    newer = TripRecord("car-5", 100, (api.network.edge_ids[0],), reason="initial")
     assert api.client.portal.call(api.resources.stores.trips.put, "car-5", newer) is True  # type: ignore[union-attr]
     answer = api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-5"), headers=UNBOUND)
     assert answer.status_code == 200, answer.text

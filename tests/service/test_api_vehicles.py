@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import threading
 import time
@@ -18,6 +19,7 @@ from models.snapshot import Snapshot
 from service import replan
 from service.app import create_app
 from service.jobs import store_derived
+from service.stores.base import TripRecord
 from tests.metrics_text import metric_sample, metric_samples
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
@@ -131,9 +133,9 @@ def test_a_replan_superseded_by_a_newer_plan_is_neither_stored_nor_pushed(api: A
     first = start_trip(api, "car-race")
     trips = api.resources.stores.trips
     real_put = trips.put
-    newer = {**api.client.get("/v1/vehicles/car-race/trip", headers=UNBOUND).json(), "plan_id": 99, "reason": "initial"}
+    newer = dataclasses.replace(TripRecord.from_dict(api.client.get("/v1/vehicles/car-race/trip", headers=UNBOUND).json()), plan_id=99, reason="initial")
 
-    async def newer_plan_lands_first(vehicle_id: str, trip: dict[str, Any]) -> bool:
+    async def newer_plan_lands_first(vehicle_id: str, trip: TripRecord) -> bool:
         # Another worker's plan for the vehicle is stored between this re-plan's id and its write.
         await real_put(vehicle_id, newer)
         return await real_put(vehicle_id, trip)
@@ -213,7 +215,7 @@ def test_a_streaming_vehicle_that_arrived_is_not_replanned_by_the_eta_check(api:
         feed_jam(api, edges)
         api.client.portal.call(api.resources.vehicles.check_eta)  # type: ignore[union-attr]
         trip = api.client.portal.call(api.resources.stores.trips.get, "car-home")  # type: ignore[union-attr]
-    assert trip["plan_id"] == first["trip"]["plan_id"]  # no plan from the origin for a parked vehicle
+    assert trip.plan_id == first["trip"]["plan_id"]  # no plan from the origin for a parked vehicle
 
 
 def test_eta_trigger_on_a_new_snapshot_pushes_a_plan_to_streaming_vehicles(api: Api) -> None:

@@ -12,6 +12,7 @@ from models.errors import RouteQueryError
 from models.network import JUNCTION_COMPLEX, JUNCTION_SIMPLE, ROAD_CURVED, ROAD_STRAIGHT, RoadNetwork
 from models.profiling import DriverProfile
 from models.snapshot import SIGNAL_GREEN, SIGNAL_NONE, SIGNAL_RED, Snapshot
+from service.stores.base import TripRecord
 from service.replan import (
     ReplanReason,
     behaviour_diverges,
@@ -76,7 +77,7 @@ def snapshot_with(
     return snapshot
 
 
-TRIP = {"edges": list(EDGES), "edge_times": [10.0, 20.0, 30.0, 40.0]}
+TRIP = TripRecord("car", 1, EDGES, edge_times=(10.0, 20.0, 30.0, 40.0))
 
 
 # ---- deviation ----------------------------------------------------------------------------------
@@ -96,15 +97,18 @@ def test_junction_interiors_and_unknown_positions_are_not_deviations() -> None:
 
 
 def test_trip_without_edges_is_refused() -> None:
-    for trip in ({}, {"edges": []}, {"edges": "AB"}, {"edges": [1, 2]}):
-        with pytest.raises(RouteQueryError, match="a trip needs 'edges'"):
-            deviated(trip, "AB")
+    with pytest.raises(RouteQueryError, match="a trip needs 'edges'"):
+        deviated(TripRecord("car", 1, ()), "AB")
+    with pytest.raises(ValueError, match="3 edge_times for 4 edges"):
+        TripRecord("car", 1, EDGES, edge_times=(1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="integer plan_id"):
+        TripRecord("car", True, EDGES)
 
 
 def test_remaining_edges_run_from_the_current_edge_on() -> None:
     assert remaining_edges(TRIP, "AB") == ["AB", "BC", "CD", "DE"]
     assert remaining_edges(TRIP, "CD") == ["CD", "DE"]
-    looped = {"edges": ["AB", "BC", "CB", "BC", "CD"]}
+    looped = TripRecord("car", 1, ("AB", "BC", "CB", "BC", "CD"))
     assert remaining_edges(looped, "BC") == ["BC", "CB", "BC", "CD"]
     assert remaining_edges(looped, "BC", start_at=2) == ["BC", "CD"]
     with pytest.raises(RouteQueryError, match="not on the planned route"):
@@ -114,9 +118,7 @@ def test_remaining_edges_run_from_the_current_edge_on() -> None:
 def test_planned_remaining_eta_sums_the_tail_of_the_plans_edge_times() -> None:
     assert planned_remaining_eta(TRIP, ["CD", "DE"]) == 70.0
     assert planned_remaining_eta(TRIP, list(EDGES)) == 100.0
-    assert planned_remaining_eta({"edges": list(EDGES)}, ["DE"]) is None
-    with pytest.raises(RouteQueryError, match="one number per route edge"):
-        planned_remaining_eta({"edges": list(EDGES), "edge_times": [1.0]}, ["DE"])
+    assert planned_remaining_eta(TripRecord("car", 1, EDGES), ["DE"]) is None
     with pytest.raises(RouteQueryError, match="tail of the trip's route"):
         planned_remaining_eta(TRIP, ["BC"])
 

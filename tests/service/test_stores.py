@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import math
 import signal
 import time
 import uuid
@@ -18,7 +19,7 @@ import pytest
 from models.keys import job_key, profiles_key, push_channel, push_channel_pattern, vehicle_of_push_channel
 from service.stores import Stores, open_stores
 from service.errors import BundleConflictError, StoreUnavailableError, SubscriptionDroppedError, UnknownBundleError
-from service.stores.base import BundleRecord, BundleRegistry, JobStore, VehicleOwner
+from service.stores.base import BundleRecord, BundleRegistry, JobStore, TripRecord, VehicleOwner
 from service.stores.memory import MemoryJobStore, MemoryTripStore
 from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port
@@ -115,7 +116,7 @@ async def test_non_json_values_are_refused_and_nothing_is_stored(stores: Stores)
     with pytest.raises(ValueError, match="profile of driver 'd'.*strict JSON"):
         await stores.profiles.put("d", {"weight": float("nan")})
     with pytest.raises(ValueError, match="trip of vehicle 'v'"):
-        await stores.trips.put("v", {"edges": {"a", "b"}})
+        await stores.trips.put("v", TripRecord("v", 1, ("a",), edge_times=(math.nan,)))
     with pytest.raises(ValueError, match="push message"):
         await stores.push.publish("v", {"eta": float("inf")})
     with pytest.raises(ValueError, match="driver id must be a non-empty string"):
@@ -124,8 +125,12 @@ async def test_non_json_values_are_refused_and_nothing_is_stored(stores: Stores)
     assert await stores.trips.get("v") is None
 
 
+def trip_of(plan_id: int, edge: str, vehicle_id: str = "veh-1") -> TripRecord:
+    return TripRecord(vehicle_id, plan_id, (edge,))
+
+
 async def test_trip_round_trip_and_plan_ids_outlive_trips(stores: Stores) -> None:
-    trip = {"plan_id": 1, "edges": ["e1", "e2"], "driver_id": "driver-1", "destination": "j9"}
+    trip = TripRecord("veh-1", 1, ("e1", "e2"), edge_times=(3.5, 4.0), driver_id="driver-1", destination="j9", reason="initial", model="g@1", planned_seq=7, updated_at=1.5)
     await stores.trips.put("veh-1", trip)
     assert await stores.trips.get("veh-1") == trip
     assert [await stores.trips.next_plan_id("veh-1") for _ in range(3)] == [1, 2, 3]
@@ -139,21 +144,21 @@ async def test_trip_round_trip_and_plan_ids_outlive_trips(stores: Stores) -> Non
 
 async def test_a_trip_is_never_replaced_by_an_older_plan(stores: Stores) -> None:
     trips = stores.trips
-    newer = {"plan_id": 5, "edges": ["e2"]}
+    newer = trip_of(5, "e2")
     assert await trips.put("veh-1", newer) is True
-    assert await trips.put("veh-1", {"plan_id": 4, "edges": ["e1"]}) is False  # the slower writer's older plan
+    assert await trips.put("veh-1", trip_of(4, "e1")) is False  # the slower writer's older plan
     assert await trips.get("veh-1") == newer
-    again = {"plan_id": 5, "edges": ["e2"], "retried": True}
+    again = TripRecord("veh-1", 5, ("e2",), reason="retried")
     assert await trips.put("veh-1", again) is True  # the same plan id: a retried write replaces
-    assert await trips.put("veh-1", {"plan_id": 6, "edges": ["e3"]}) is True
-    assert (await trips.get("veh-1"))["plan_id"] == 6
-    for bad in ({"edges": ["e1"]}, {"plan_id": True}, {"plan_id": "7"}, {"plan_id": 7.5}, {"plan_id": -1}):
+    assert await trips.put("veh-1", trip_of(6, "e3")) is True
+    assert (await trips.get("veh-1")).plan_id == 6
+    for bad in (None, True, "7", 7.5, -1):
         with pytest.raises(ValueError, match="trip of vehicle 'veh-1' needs an integer plan_id"):
-            await trips.put("veh-1", bad)
-    assert (await trips.get("veh-1"))["plan_id"] == 6
+            await trips.put("veh-1", TripRecord("veh-1", bad, ("e1",)))  # type: ignore[arg-type]
+    assert (await trips.get("veh-1")).plan_id == 6
     # A deleted trip is no reference any more: the vehicle's next trip may carry any id.
     assert await trips.delete("veh-1") is True
-    assert await trips.put("veh-1", {"plan_id": 1, "edges": ["e1"]}) is True
+    assert await trips.put("veh-1", trip_of(1, "e1")) is True
 
 
 async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: OpenStores) -> None:
@@ -162,11 +167,11 @@ async def test_concurrent_trip_writes_keep_the_highest_plan(open_test_stores: Op
     worker_b = worker_a if worker_a.backend == "memory" else await open_test_stores()
     order = [3, 9, 1, 7, 5, 8, 2, 6, 4]
     outcomes = await asyncio.gather(*(
-        (worker_a if n % 2 else worker_b).trips.put("veh-1", {"plan_id": n, "edges": [f"e{n}"]}) for n in order
+        (worker_a if n % 2 else worker_b).trips.put("veh-1", trip_of(n, f"e{n}")) for n in order
     ))
     # Whatever order the writes reached the store in, the highest plan is the trip, and was stored.
-    assert (await worker_a.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
-    assert (await worker_b.trips.get("veh-1")) == {"plan_id": 9, "edges": ["e9"]}
+    assert (await worker_a.trips.get("veh-1")) == trip_of(9, "e9")
+    assert (await worker_b.trips.get("veh-1")) == trip_of(9, "e9")
     assert outcomes[order.index(9)] is True
 
 
@@ -181,13 +186,13 @@ async def test_trips_and_plan_ids_expire_after_their_last_plan_and_an_arrival_sh
     else:
         trips, elapse = stores.trips, asyncio.sleep  # Redis expires on its own clock
     assert await trips.next_plan_id("veh-1") == 1
-    assert await trips.put("veh-1", {"plan_id": 1, "edges": ["e1"]}) is True
-    assert await trips.put("veh-2", {"plan_id": 1, "edges": ["e2"]}) is True
+    assert await trips.put("veh-1", trip_of(1, "e1")) is True
+    assert await trips.put("veh-2", trip_of(1, "e2", "veh-2")) is True
     await trips.retire("veh-2", 1)  # arrived: kept a second
     await trips.retire("veh-1", 3600)  # never lengthens a trip
     await elapse(1.3)
     assert await trips.get("veh-2") is None
-    assert (await trips.get("veh-1"))["edges"] == ["e1"]
+    assert (await trips.get("veh-1")).edges == ("e1",)
     await elapse(1.0)
     assert await trips.get("veh-1") is None  # idle past trip_ttl_s: gone, and so is its counter
     assert await trips.next_plan_id("veh-1") == 1
@@ -214,13 +219,13 @@ async def test_the_first_claim_of_a_vehicle_wins_across_workers(open_test_stores
 
 async def test_a_claim_that_registers_an_id_deletes_the_former_owners_trip(stores: Stores) -> None:
     trips = stores.trips
-    await trips.put("veh-2", {"plan_id": 4, "edges": ["e1"], "driver_id": "alice"})  # left by a former owner
+    await trips.put("veh-2", TripRecord("veh-2", 4, ("e1",), driver_id="alice"))  # left by a former owner
     assert await trips.claim("veh-2", OTHER_OWNER, DAY_S) == (OTHER_OWNER, True)
     assert await trips.get("veh-2") is None
-    await trips.put("veh-2", {"plan_id": 1, "edges": ["e2"]})  # the new owner's first trip; any plan id
+    await trips.put("veh-2", trip_of(1, "e2", "veh-2"))  # the new owner's first trip; any plan id
     assert await trips.claim("veh-2", OTHER_OWNER, DAY_S) == (OTHER_OWNER, False)
     assert await trips.claim("veh-2", ALICE_OWNER, DAY_S) == (OTHER_OWNER, False)
-    assert (await trips.get("veh-2"))["edges"] == ["e2"]  # a claim that registers nothing deletes nothing
+    assert (await trips.get("veh-2")).edges == ("e2",)  # a claim that registers nothing deletes nothing
     assert await trips.next_plan_id("veh-2") >= 1
     # Released: owner and trip are gone, and the next claim registers the id afresh.
     assert await trips.release("veh-2") is True and await trips.release("veh-2") is False
