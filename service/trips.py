@@ -21,7 +21,7 @@ from service.errors import ProblemError
 from service.live_state import StateView
 from service.planner import RoutePlan
 from service.schemas import XY, LonLat, RouteCreate
-from service.stores.base import ProfileStore, TripRecord, TripStore, bounded
+from service.stores.base import ProfileRecord, ProfileStore, TripRecord, TripStore, bounded
 
 if TYPE_CHECKING:  # service.vehicles imports this module
     from service.vehicles import VehicleRuntime
@@ -78,17 +78,17 @@ def junction_location(network: RoadNetwork, index: int) -> dict[str, Any]:
     return resolve_location(network, network.junction_ids[index])[1]
 
 
-def effective_preference(profile: dict[str, Any] | None) -> PreferenceVector | None:
+def effective_preference(profile: ProfileRecord | None) -> PreferenceVector | None:
     """The vector model selection uses: explicit, else a complete derived profile, else None."""
-    if not profile:
+    if profile is None:
         return None
     try:
-        if profile.get("explicit"):
-            return PreferenceVector.from_dict(profile["explicit"])
-        if profile.get("derived"):
-            return DriverProfile.from_dict(profile["derived"]).to_preference_vector()
+        if profile.explicit:
+            return PreferenceVector.from_dict(profile.explicit)
+        if profile.derived:
+            return DriverProfile.from_dict(profile.derived).to_preference_vector()
     except (PreferenceError, TypeError, KeyError, ValueError) as exc:
-        log.warning("ignoring an unusable stored profile of %s: %s", profile.get("driver_id"), exc)
+        log.warning("ignoring an unusable stored profile of %s: %s", profile.driver_id, exc)
     return None
 
 
@@ -106,7 +106,7 @@ def what_if_preference(is_operator: bool, body: RouteCreate) -> PreferenceVector
     return PreferenceVector.from_dict(body.preferences.model_dump())
 
 
-async def load_profile(profiles: ProfileStore, driver_id: str | None, degraded: list[str], timeout_s: float) -> dict[str, Any] | None:
+async def load_profile(profiles: ProfileStore, driver_id: str | None, degraded: list[str], timeout_s: float) -> ProfileRecord | None:
     """The driver's stored profile, or None (noted in ``degraded``) when the store is down."""
     if driver_id is None:
         return None

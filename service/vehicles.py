@@ -35,7 +35,7 @@ from service import replan
 from service.cancellation import raise_if_cancelling
 from service.errors import ProblemError
 from service.schemas import XY, LonLat, TelemetryCreate
-from service.stores.base import TripRecord, TripStore, bounded
+from service.stores.base import ProfileRecord, TripRecord, TripStore, bounded
 from service.trips import effective_preference, junction_location, make_trip, no_trip, plan_message, route_public
 
 if TYPE_CHECKING:  # service.deps imports this module
@@ -108,7 +108,7 @@ class _VehicleState:
     driver_id: str | None = None
     """The trip's driver: a new plan for another driver (the id changed hands) starts afresh."""
     estimator: BehaviourEstimator = field(default_factory=BehaviourEstimator)
-    profile: dict[str, Any] | None = None
+    profile: ProfileRecord | None = None
     profile_loaded: bool = False
     diverging: bool = False
     position: int = 0
@@ -215,7 +215,7 @@ class VehicleRuntime:
         for vehicle_id in idle:
             del self._states[vehicle_id]
 
-    async def _profile(self, state: _VehicleState, driver_id: str | None) -> dict[str, Any] | None:
+    async def _profile(self, state: _VehicleState, driver_id: str | None) -> ProfileRecord | None:
         if not state.profile_loaded:
             resources = self._resources()
             if driver_id is not None:
@@ -309,7 +309,7 @@ class VehicleRuntime:
             position = edges.index(edge_id, state.position) if edge_id in edges[state.position :] else edges.index(edge_id)
             state.position = position
             profile = await self._profile(state, trip.driver_id)
-            derived = (profile or {}).get("derived")
+            derived = profile.derived if profile is not None else None
             road = replan.road_attributes(network, view.snapshot, edge)
             diverging = replan.behaviour_diverges(state.estimator, derived, road) if derived else False
             if diverging and not state.diverging and not result["arrived"]:

@@ -1,6 +1,6 @@
 """Driver profiles: explicit preferences (PUT/GET/DELETE) and trajectory uploads that derive them.
 
-A stored profile is ``{"driver_id", "explicit", "derived", "report", "updated_at"}``; model
+A stored profile is a ``ProfileRecord`` (explicit vector, derived profile, report); model
 selection uses ``explicit`` when set, else a complete ``derived`` one
 (``service.trips.effective_preference``). An upload is streamed to a temporary file (stopped at
 ``max_upload_bytes``); up to ``async_upload_bytes`` it is profiled before the answer (201), above
@@ -16,6 +16,7 @@ import logging
 import os
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -27,6 +28,7 @@ from service.deps import JobsDep, NetworkDep, Principal, ProfilesDep, SettingsDe
 from service.errors import ProblemError
 from service.jobs import profile_file, profile_public, store_derived
 from service.schemas import ID_PATTERN, JobPublic, PreferencesCreate, PreferencesPublic, TrajectoryResultPublic
+from service.stores.base import ProfileRecord
 
 log = logging.getLogger("edgeroute.service.drivers")
 
@@ -58,8 +60,8 @@ def _check_access(principal: Principal, driver_id: str) -> None:
 async def put_preferences(driver_id: DriverIdPath, body: PreferencesCreate, principal: VehicleAuth, profiles: ProfilesDep) -> dict[str, Any]:
     _check_access(principal, driver_id)
     vector = PreferenceVector.from_dict(body.model_dump())  # duplicate priorities are refused here
-    record = await profiles.get(driver_id) or {"driver_id": driver_id, "derived": None}
-    record.update(explicit=vector.to_dict(), updated_at=time.time())
+    record = await profiles.get(driver_id) or ProfileRecord(driver_id)
+    record = replace(record, explicit=vector.to_dict(), updated_at=time.time())
     await profiles.put(driver_id, record)
     return profile_public(driver_id, record)
 
@@ -78,11 +80,10 @@ async def delete_preferences(driver_id: DriverIdPath, principal: VehicleAuth, pr
     """Removes the explicit vector; a profile derived from trajectories stays (and then serves)."""
     _check_access(principal, driver_id)
     record = await profiles.get(driver_id)
-    if record is None or record.get("explicit") is None:
+    if record is None or record.explicit is None:
         raise ProblemError(404, f"driver {driver_id!r} has no explicit preferences to remove", slug="not-found")
-    if record.get("derived"):
-        record.update(explicit=None, updated_at=time.time())
-        await profiles.put(driver_id, record)
+    if record.derived:
+        await profiles.put(driver_id, replace(record, explicit=None, updated_at=time.time()))
     else:
         await profiles.delete(driver_id)
     return Response(status_code=204)
@@ -137,7 +138,7 @@ async def upload_trajectories(
         raise ProblemError(422, "the upload is empty; send the trajectory file as the request body", slug="bad-trajectory")
     if size > settings.async_upload_bytes:
         job = await jobs.submit(driver_id, path)
-        return JSONResponse(JobPublic(**job).model_dump(), status_code=202, headers={"Location": f"/v1/jobs/{job['job_id']}"})
+        return JSONResponse(JobPublic(**job.to_dict()).model_dump(), status_code=202, headers={"Location": f"/v1/jobs/{job.job_id}"})
     try:
         derived, report = await asyncio.to_thread(profile_file, path, network)
     finally:
@@ -151,5 +152,5 @@ async def get_job(job_id: JobIdPath, principal: VehicleAuth, jobs: JobsDep) -> d
     job = await jobs.get(job_id)
     if job is None:
         raise ProblemError(404, f"no job {job_id}", slug="not-found")
-    _check_access(principal, job["driver_id"])
-    return job
+    _check_access(principal, job.driver_id)
+    return job.to_dict()

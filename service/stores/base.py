@@ -23,7 +23,7 @@ import json
 import math
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import asdict, dataclass, fields
-from typing import Any, Protocol, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 
 from models.keys import job_key
 from service.errors import StoreUnavailableError
@@ -80,12 +80,62 @@ def ttl_seconds(ttl_s: float) -> int:
     return math.ceil(ttl_s)
 
 
+def _from_known(cls: type[T], data: dict[str, Any]) -> T:
+    # Unknown keys are ignored: a record written by a later version still reads.
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    return cls(**{k: v for k, v in data.items() if k in known})
+
+
+@dataclass(frozen=True)
+class ProfileRecord:
+    """A driver's stored profile: the explicit preference vector (``PreferenceVector.to_dict``)
+    and/or the one derived from trajectories (``DriverProfile.to_dict``, with its report)."""
+
+    driver_id: str
+    explicit: dict[str, Any] | None = None
+    derived: dict[str, Any] | None = None
+    report: dict[str, Any] | None = None
+    updated_at: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ProfileRecord":
+        return _from_known(cls, data)
+
+
+JobStatus = Literal["pending", "running", "done", "failed"]
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """A background job's whole state: ``report`` and ``profile`` once done, ``error`` once failed."""
+
+    job_id: str
+    driver_id: str
+    status: JobStatus
+    created_at: float
+    finished_at: float | None = None
+    report: dict[str, Any] | None = None
+    profile: dict[str, Any] | None = None
+    """The driver's profile after the job (``PreferencesPublic``'s fields)."""
+    error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "JobRecord":
+        return _from_known(cls, data)
+
+
 class ProfileStore(Protocol):
     """Driver profiles: an explicit preference vector and/or one derived from trajectories."""
 
-    async def get(self, driver_id: str) -> dict[str, Any] | None: ...
+    async def get(self, driver_id: str) -> ProfileRecord | None: ...
 
-    async def put(self, driver_id: str, profile: dict[str, Any]) -> None: ...
+    async def put(self, driver_id: str, profile: ProfileRecord) -> None: ...
 
     async def delete(self, driver_id: str) -> bool:
         """True when there was a profile to delete."""
@@ -267,8 +317,7 @@ class TripRecord:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TripRecord":
         """The record ``to_dict`` wrote; unknown keys are ignored (a record of a later version)."""
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in data.items() if k in known})
+        return _from_known(cls, data)
 
 
 class TripStore(Protocol):
@@ -332,9 +381,9 @@ class JobStore(Protocol):
     ValueError for a job id that is empty or has ':' or whitespace, or a ttl that is not > 0.
     """
 
-    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None: ...
+    async def put(self, job_id: str, record: JobRecord, ttl_s: float) -> None: ...
 
-    async def get(self, job_id: str) -> dict[str, Any] | None:
+    async def get(self, job_id: str) -> JobRecord | None:
         """The job's record; None once it expired, or when the id is unknown."""
         ...
 

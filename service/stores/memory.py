@@ -23,6 +23,8 @@ from models.keys import vehicle_owner_key
 from service.errors import BundleConflictError, SubscriptionDroppedError, UnknownBundleError
 from service.stores.base import (
     BundleRecord,
+    JobRecord,
+    ProfileRecord,
     TripRecord,
     VehicleOwner,
     check_id,
@@ -48,13 +50,13 @@ class MemoryProfileStore:
     def __init__(self) -> None:
         self._profiles: dict[str, str] = {}
 
-    async def get(self, driver_id: str) -> dict[str, Any] | None:
+    async def get(self, driver_id: str) -> ProfileRecord | None:
         text = self._profiles.get(check_id(driver_id, "driver id"))
-        return None if text is None else json.loads(text)
+        return None if text is None else ProfileRecord.from_dict(json.loads(text))
 
-    async def put(self, driver_id: str, profile: dict[str, Any]) -> None:
+    async def put(self, driver_id: str, profile: ProfileRecord) -> None:
         check_id(driver_id, "driver id")
-        self._profiles[driver_id] = encode_json(profile, f"profile of driver {driver_id!r}")
+        self._profiles[driver_id] = encode_json(profile.to_dict(), f"profile of driver {driver_id!r}")
 
     async def delete(self, driver_id: str) -> bool:
         return self._profiles.pop(check_id(driver_id, "driver id"), None) is not None
@@ -192,14 +194,14 @@ class MemoryJobStore:
     def __init__(self, *, clock: Callable[[], float] = time.monotonic) -> None:
         self._jobs = ExpiringTexts(clock)
 
-    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
+    async def put(self, job_id: str, record: JobRecord, ttl_s: float) -> None:
         check_job_id(job_id)
         lifetime = ttl_seconds(ttl_s)
-        self._jobs.put(job_id, encode_json(record, f"record of job {job_id!r}"), lifetime)
+        self._jobs.put(job_id, encode_json(record.to_dict(), f"record of job {job_id!r}"), lifetime)
 
-    async def get(self, job_id: str) -> dict[str, Any] | None:
+    async def get(self, job_id: str) -> JobRecord | None:
         text = self._jobs.get(check_job_id(job_id))
-        return None if text is None else json.loads(text)
+        return None if text is None else JobRecord.from_dict(json.loads(text))
 
     def __len__(self) -> int:
         """Records held, the expired ones not yet pruned included (for tests)."""

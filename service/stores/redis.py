@@ -48,6 +48,8 @@ from service.cancellation import raise_if_cancelling
 from service.errors import BundleConflictError, StoreUnavailableError, UnknownBundleError
 from service.stores.base import (
     BundleRecord,
+    JobRecord,
+    ProfileRecord,
     TripRecord,
     VehicleOwner,
     check_id,
@@ -144,13 +146,13 @@ class RedisProfileStore:
         self._backend = backend
         self._key = profiles_key(backend.namespace)
 
-    async def get(self, driver_id: str) -> dict[str, Any] | None:
+    async def get(self, driver_id: str) -> ProfileRecord | None:
         text = await self._backend.call(self._backend.client.hget(self._key, check_id(driver_id, "driver id")))
-        return None if text is None else json.loads(text)
+        return None if text is None else ProfileRecord.from_dict(json.loads(text))
 
-    async def put(self, driver_id: str, profile: dict[str, Any]) -> None:
+    async def put(self, driver_id: str, profile: ProfileRecord) -> None:
         check_id(driver_id, "driver id")
-        text = encode_json(profile, f"profile of driver {driver_id!r}")
+        text = encode_json(profile.to_dict(), f"profile of driver {driver_id!r}")
         await self._backend.call(self._backend.client.hset(self._key, driver_id, text))
 
     async def delete(self, driver_id: str) -> bool:
@@ -281,16 +283,16 @@ class RedisJobStore:
     def _key(self, job_id: str) -> str:
         return job_key(job_id, self._backend.namespace)  # which refuses a bad id
 
-    async def put(self, job_id: str, record: dict[str, Any], ttl_s: float) -> None:
+    async def put(self, job_id: str, record: JobRecord, ttl_s: float) -> None:
         key = self._key(job_id)
         lifetime = ttl_seconds(ttl_s)
-        text = encode_json(record, f"record of job {job_id!r}")
+        text = encode_json(record.to_dict(), f"record of job {job_id!r}")
         # One command: the value and its expiry land together, and a retried SET just writes them again.
         await self._backend.call(self._backend.client.set(key, text, ex=lifetime))
 
-    async def get(self, job_id: str) -> dict[str, Any] | None:
+    async def get(self, job_id: str) -> JobRecord | None:
         text = await self._backend.call(self._backend.client.get(self._key(job_id)))
-        return None if text is None else json.loads(text)
+        return None if text is None else JobRecord.from_dict(json.loads(text))
 
 
 # KEYS: records, archives, versions, generation. ARGV: ref, record JSON, archive, version, channel.

@@ -146,8 +146,8 @@ def test_a_finished_job_stays_pollable_and_each_of_its_states_is_written_with_th
     real_put = jobs.put
     written: list[tuple[str, str, float]] = []
 
-    async def put(job_id: str, record: dict[str, Any], ttl_s: float) -> None:
-        written.append((job_id, record["status"], ttl_s))
+    async def put(job_id: str, record: Any, ttl_s: float) -> None:
+        written.append((job_id, record.status, ttl_s))
         await real_put(job_id, record, ttl_s)
 
     monkeypatch.setattr(jobs, "put", put)
@@ -223,11 +223,11 @@ def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: 
     try:
         busy = portal.call(runner.submit, "alice", running)
         deadline = time.monotonic() + 10
-        while portal.call(runner.get, busy["job_id"])["status"] != "running":
+        while portal.call(runner.get, busy.job_id).status != "running":
             assert time.monotonic() < deadline, "the job did not start"
             time.sleep(0.02)
 
-        async def submit_and_close() -> dict[str, Any]:
+        async def submit_and_close() -> Any:
             # No await between the two: the second job's task is cancelled before its first step.
             job = await runner.submit("alice", never_started)
             await runner.close()
@@ -237,6 +237,6 @@ def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: 
     finally:
         release.set()
     for job in (busy, fresh):
-        record = portal.call(runner.get, job["job_id"])
-        assert record["status"] == "failed" and "shut down" in record["error"], record
+        record = portal.call(runner.get, job.job_id)
+        assert record.status == "failed" and "shut down" in record.error, record
     assert not never_started.exists() and not running.exists()

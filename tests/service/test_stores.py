@@ -5,6 +5,7 @@ and a server killed with -9 and restarted on its append-only file."""
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hashlib
 import math
 import signal
@@ -19,7 +20,7 @@ import pytest
 from models.keys import job_key, profiles_key, push_channel, push_channel_pattern, vehicle_of_push_channel
 from service.stores import Stores, open_stores
 from service.errors import BundleConflictError, StoreUnavailableError, SubscriptionDroppedError, UnknownBundleError
-from service.stores.base import BundleRecord, BundleRegistry, JobStore, TripRecord, VehicleOwner
+from service.stores.base import BundleRecord, BundleRegistry, JobRecord, JobStore, ProfileRecord, TripRecord, VehicleOwner
 from service.stores.memory import MemoryJobStore, MemoryTripStore
 from service.stores.redis import BACKOFF_CAP_S, RETRIES
 from tests.conftest import PersistentRedis, free_port
@@ -94,17 +95,17 @@ async def add_bundle(registry: BundleRegistry, bundle_id: str, version: int) -> 
 
 
 async def test_profile_round_trip_copy_overwrite_and_delete(stores: Stores) -> None:
-    profile = {"preference": {"road_type": "straight", "lanes": "two"}, "confidence": [0.8, 0.6], "explicit": True}
+    profile = ProfileRecord("driver-1", explicit={"road_type": "straight", "lanes": "two"}, derived={"confidence": [0.8, 0.6]}, updated_at=2.5)
     assert await stores.profiles.get("driver-1") is None
 
     await stores.profiles.put("driver-1", profile)
     stored = await stores.profiles.get("driver-1")
     assert stored == profile
-    stored["confidence"].append(1.0)  # a returned dict is the caller's own copy
+    stored.derived["confidence"].append(1.0)  # a returned record is the caller's own copy
     assert await stores.profiles.get("driver-1") == profile
 
-    await stores.profiles.put("driver-1", {"explicit": False})
-    assert await stores.profiles.get("driver-1") == {"explicit": False}
+    await stores.profiles.put("driver-1", ProfileRecord("driver-1"))
+    assert await stores.profiles.get("driver-1") == ProfileRecord("driver-1")
     assert await stores.profiles.get("driver-2") is None
 
     assert await stores.profiles.delete("driver-1") is True
@@ -114,13 +115,13 @@ async def test_profile_round_trip_copy_overwrite_and_delete(stores: Stores) -> N
 
 async def test_non_json_values_are_refused_and_nothing_is_stored(stores: Stores) -> None:
     with pytest.raises(ValueError, match="profile of driver 'd'.*strict JSON"):
-        await stores.profiles.put("d", {"weight": float("nan")})
+        await stores.profiles.put("d", ProfileRecord("d", derived={"weight": float("nan")}))
     with pytest.raises(ValueError, match="trip of vehicle 'v'"):
         await stores.trips.put("v", TripRecord("v", 1, ("a",), edge_times=(math.nan,)))
     with pytest.raises(ValueError, match="push message"):
         await stores.push.publish("v", {"eta": float("inf")})
     with pytest.raises(ValueError, match="driver id must be a non-empty string"):
-        await stores.profiles.put("", {})
+        await stores.profiles.put("", ProfileRecord(""))
     assert await stores.profiles.get("d") is None
     assert await stores.trips.get("v") is None
 
@@ -287,18 +288,22 @@ JOB_ID = "0123456789abcdef0123456789abcdef"
 DAY_S = 86_400.0
 
 
+def job_of(job_id: str, status: str = "pending", created_at: float = 1.0) -> JobRecord:
+    return JobRecord(job_id, "alice", status, created_at)  # type: ignore[arg-type]
+
+
 async def test_job_round_trip_copy_overwrite_and_unknown_ids(stores: Stores) -> None:
     jobs = stores.jobs
     assert await jobs.get(JOB_ID) is None
-    pending = {"job_id": JOB_ID, "driver_id": "alice", "status": "pending", "created_at": 1_700_000_000.5}
+    pending = JobRecord(JOB_ID, "alice", "pending", 1_700_000_000.5)
     await jobs.put(JOB_ID, pending, DAY_S)
     stored = await jobs.get(JOB_ID)
     assert stored == pending
-    stored["status"] = "mutated"  # a returned dict is the caller's own copy
-    assert await jobs.get(JOB_ID) == pending
 
-    done = {**pending, "status": "done", "report": {"total_rows": 3}, "profile": {"derived": {"records": 3}}}
+    done = dataclasses.replace(pending, status="done", report={"total_rows": 3}, profile={"derived": {"records": 3}})
     await jobs.put(JOB_ID, done, DAY_S)
+    stored = await jobs.get(JOB_ID)
+    stored.report["total_rows"] = 4  # a returned record is the caller's own copy
     assert await jobs.get(JOB_ID) == done
     assert await jobs.get("f" * 32) is None
     # Jobs are not profiles: a driver named like a job id has no job, and the reverse.
@@ -308,29 +313,29 @@ async def test_job_round_trip_copy_overwrite_and_unknown_ids(stores: Stores) -> 
 async def test_job_records_expire_after_their_ttl(jobs_and_elapse: tuple[JobStore, Elapse]) -> None:
     jobs, elapse = jobs_and_elapse
     short, long = "a" * 32, "b" * 32
-    await jobs.put(short, {"status": "done"}, 1)
-    await jobs.put(long, {"status": "running"}, DAY_S)
-    assert await jobs.get(short) == {"status": "done"}
+    await jobs.put(short, job_of(short, "done"), 1)
+    await jobs.put(long, job_of(long, "running"), DAY_S)
+    assert await jobs.get(short) == job_of(short, "done")
     await elapse(1.2)
     assert await jobs.get(short) is None  # gone, like an id never stored
-    assert await jobs.get(long) == {"status": "running"}
+    assert await jobs.get(long) == job_of(long, "running")
     # A new write of an expired job stores it again, with a lifetime of its own.
-    await jobs.put(short, {"status": "failed"}, DAY_S)
-    assert await jobs.get(short) == {"status": "failed"}
+    await jobs.put(short, job_of(short, "failed"), DAY_S)
+    assert await jobs.get(short) == job_of(short, "failed")
 
 
 async def test_bad_job_ids_ttls_and_records_are_refused_and_nothing_is_stored(stores: Stores) -> None:
     jobs = stores.jobs
     for bad in ("", "a:b", "a b", "a\tb", "a\n"):
         with pytest.raises(ValueError, match="job id"):
-            await jobs.put(bad, {"status": "pending"}, DAY_S)
+            await jobs.put(bad, job_of(bad), DAY_S)
         with pytest.raises(ValueError, match="job id"):
             await jobs.get(bad)
     for ttl in (0, -1.0, float("nan"), float("inf"), True):
         with pytest.raises(ValueError, match="a ttl must be"):
-            await jobs.put(JOB_ID, {"status": "pending"}, ttl)
+            await jobs.put(JOB_ID, job_of(JOB_ID), ttl)
     with pytest.raises(ValueError, match=f"record of job '{JOB_ID}'.*strict JSON"):
-        await jobs.put(JOB_ID, {"created_at": float("nan")}, DAY_S)
+        await jobs.put(JOB_ID, JobRecord(JOB_ID, "alice", "pending", float("nan")), DAY_S)
     assert await jobs.get(JOB_ID) is None
 
 
@@ -338,20 +343,20 @@ async def test_memory_job_store_rounds_ttls_up_and_prunes_expired_records_on_put
     now = [0.0]
     jobs = MemoryJobStore(clock=lambda: now[0])
     for n in range(50):
-        await jobs.put(f"old{n}", {"n": n}, 1)
-    await jobs.put("fraction", {"n": -1}, 0.2)  # whole seconds, rounded up, as on Redis (EX)
-    await jobs.put("kept", {"n": 1}, 1)
-    await jobs.put("kept", {"n": 2}, 10)  # the rewrite's lifetime counts, not the first one's
+        await jobs.put(f"old{n}", job_of(f"old{n}", created_at=n), 1)
+    await jobs.put("fraction", job_of("fraction", created_at=-1), 0.2)  # whole seconds, rounded up, as on Redis (EX)
+    await jobs.put("kept", job_of("kept", created_at=1), 1)
+    await jobs.put("kept", job_of("kept", created_at=2), 10)  # the rewrite's lifetime counts, not the first one's
     now[0] = 0.5
-    assert await jobs.get("fraction") == {"n": -1}
+    assert await jobs.get("fraction") == job_of("fraction", created_at=-1)
     now[0] = 1.0
     assert await jobs.get("fraction") is None and await jobs.get("old0") is None
     assert len(jobs) == 52  # hidden at once, freed on the next put
-    await jobs.put("new", {"n": 3}, 1)
+    await jobs.put("new", job_of("new", created_at=3), 1)
     assert len(jobs) == 2
-    assert await jobs.get("kept") == {"n": 2} and await jobs.get("new") == {"n": 3}
+    assert await jobs.get("kept") == job_of("kept", created_at=2) and await jobs.get("new") == job_of("new", created_at=3)
     now[0] = 10.0
-    await jobs.put("newer", {"n": 4}, 1)
+    await jobs.put("newer", job_of("newer", created_at=4), 1)
     assert len(jobs) == 1 and await jobs.get("kept") is None
 
 
@@ -363,7 +368,7 @@ async def test_redis_keeps_each_job_in_a_key_of_its_own_with_its_expiry(redis_ur
     client = aioredis.Redis.from_url(redis_url)
     try:
         async with await open_stores(redis_url, namespace=namespace, timeout_s=TIMEOUT_S) as stores:
-            await stores.jobs.put(JOB_ID, {"status": "pending"}, 3_600.5)
+            await stores.jobs.put(JOB_ID, job_of(JOB_ID), 3_600.5)
             ttl = await client.ttl(job_key(JOB_ID, namespace))
             assert 3_590 < ttl <= 3_601  # rounded up to whole seconds
             assert await client.exists(profiles_key(namespace)) == 0  # nothing in the profile hash
@@ -674,7 +679,7 @@ def persistent_redis(tmp_path: Path) -> Iterator[PersistentRedis]:
 @pytest.mark.redis
 async def test_redis_killed_and_restarted_loses_nothing_and_stores_reconnect(persistent_redis: PersistentRedis) -> None:
     async with await open_stores(persistent_redis.url, namespace="restart", timeout_s=TIMEOUT_S) as stores:
-        profiles = {f"driver-{n}": {"preference": {"lanes": "two"}, "confidence": [n / 10]} for n in range(5)}
+        profiles = {f"driver-{n}": ProfileRecord(f"driver-{n}", derived={"preference": {"lanes": "two"}, "confidence": [n / 10]}) for n in range(5)}
         for driver_id, profile in profiles.items():
             await stores.profiles.put(driver_id, profile)
         first, first_archive = await add_bundle(stores.registry, "dpm", 1)
@@ -730,7 +735,7 @@ async def test_redis_killed_and_restarted_loses_nothing_and_stores_reconnect(per
 @pytest.mark.redis
 async def test_frozen_redis_times_out_in_bounded_time_then_recovers(persistent_redis: PersistentRedis) -> None:
     async with await open_stores(persistent_redis.url, namespace="frozen", timeout_s=TIMEOUT_S) as stores:
-        await stores.profiles.put("driver-1", {"explicit": True})
+        await stores.profiles.put("driver-1", ProfileRecord("driver-1", explicit={"lanes": "two"}))
         assert persistent_redis.process is not None
         # SIGSTOP keeps the TCP connection open but nothing answers: only timeouts end the wait.
         persistent_redis.process.send_signal(signal.SIGSTOP)
@@ -745,7 +750,7 @@ async def test_frozen_redis_times_out_in_bounded_time_then_recovers(persistent_r
         finally:
             persistent_redis.process.send_signal(signal.SIGCONT)
         assert elapsed >= TIMEOUT_S  # it did wait on the frozen server (not refused at once)
-        assert await stores.profiles.get("driver-1") == {"explicit": True}
+        assert await stores.profiles.get("driver-1") == ProfileRecord("driver-1", explicit={"lanes": "two"})
         await stores.ping()
 
 
