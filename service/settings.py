@@ -141,6 +141,9 @@ class Settings(BaseSettings):
     still to drive it (``models.paths.load_charge``), so a node that routes much of the traffic
     spreads it; 0 plans on the live state alone. ``fastest`` and ``shortest`` never pay it (they
     are the peers a navigation app stands for)."""
+    load_charge_usage: Literal["snapshot", "trips"] = "snapshot"
+    """Whose remaining routes the load charge counts: the snapshot's ``future_usage`` (SUMO's count of
+    every running vehicle), or ``trips``, the running trips this worker planned (``service.usage``)."""
     k: int = Field(default=4, ge=1, le=8)
     """Candidate paths scored per route when the request does not say."""
     state_namespace: str = Field(default="default", pattern=STATE_NAMESPACE_PATTERN)

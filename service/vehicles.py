@@ -31,12 +31,15 @@ import numpy as np
 from models.behaviour import BehaviourEstimator, TelemetrySample
 from models.errors import EdgerouteError, RouteQueryError, TrajectoryError
 from models.network import RoadNetwork
+from models.snapshot import Snapshot
 from service import replan
 from service.cancellation import raise_if_cancelling
 from service.errors import ProblemError
+from service.planner import RoutePlan
 from service.schemas import XY, LonLat, TelemetryCreate
 from service.stores.base import ProfileRecord, TripRecord, TripStore, bounded
 from service.trips import effective_preference, junction_location, make_trip, no_trip, plan_message, route_public
+from service.usage import TripUsage
 
 if TYPE_CHECKING:  # service.deps imports this module
     from service.deps import Resources
@@ -129,6 +132,26 @@ class VehicleRuntime:
         # Per vehicle: the lock and how many tasks hold or wait for it. An idle vehicle needs no
         # lock, so an entry lives only while someone uses it.
         self._locks: dict[str, tuple[asyncio.Lock, list[int]]] = {}
+        self._usage: TripUsage | None = None
+
+    @property
+    def usage(self) -> TripUsage:
+        """The edges this worker's running trips have still ahead (``service.usage``)."""
+        if self._usage is None:
+            self._usage = TripUsage(self._resources().network.num_edges)
+        return self._usage
+
+    def planning_snapshot(self, live: Snapshot, *, vehicle_id: str | None = None) -> Snapshot:
+        """The snapshot routes are planned on: ``live``, or with ``EDGEROUTE_LOAD_CHARGE_USAGE=trips``
+        ``live`` with this worker's trips (but ``vehicle_id``'s own) as its ``future_usage``."""
+        if self._resources().settings.load_charge_usage == "trips":
+            return self.usage.planning_snapshot(live, without=vehicle_id)
+        return live
+
+    def planned(self, vehicle_id: str, plan: RoutePlan) -> None:
+        """A plan became the vehicle's trip: count its edges from now on."""
+        index = self._resources().network.edge_index
+        self.usage.planned(vehicle_id, [index[e] for e in plan.edges], plan.eta_s)
 
     @property
     def locator(self) -> EdgeLocator:
@@ -137,8 +160,10 @@ class VehicleRuntime:
         return self._locator
 
     def forget(self, vehicle_id: str) -> None:
-        """A new trip starts: drop the behaviour window and position of the old one."""
+        """A new trip starts: drop the behaviour window and position of the old one, and its edges."""
         self._states.pop(vehicle_id, None)
+        if self._usage is not None:
+            self._usage.ended(vehicle_id)
 
     def stream_opened(self, vehicle_id: str) -> None:
         self._streams[vehicle_id] = self._streams.get(vehicle_id, 0) + 1
@@ -263,6 +288,8 @@ class VehicleRuntime:
                 # origin (a state rebuilt from scratch would put it back on the route's first edge).
                 first_arrival = not state.arrived
                 self._states[vehicle_id] = _VehicleState(plan_id=state.plan_id, arrived=True)
+                if self._usage is not None:
+                    self._usage.ended(vehicle_id)
                 if first_arrival:
                     # An arrived trip is kept only a while (a vehicle reconnecting reads its last plan).
                     resources = self._resources()
@@ -308,6 +335,8 @@ class VehicleRuntime:
         else:
             position = edges.index(edge_id, state.position) if edge_id in edges[state.position :] else edges.index(edge_id)
             state.position = position
+            if self._usage is not None:
+                self._usage.advanced(vehicle_id, position)
             profile = await self._profile(state, trip.driver_id)
             derived = profile.derived if profile is not None else None
             road = replan.road_attributes(network, view.snapshot, edge)
@@ -350,7 +379,7 @@ class VehicleRuntime:
         profile = await self._profile(state, trip.driver_id)
         try:
             plan = resources.planner.plan_from_edge(
-                edge, destination, view.snapshot, resources.watcher.current,
+                edge, destination, self.planning_snapshot(view.snapshot, vehicle_id=vehicle_id), resources.watcher.current,
                 driver=effective_preference(profile), threshold=resources.settings.similarity_threshold, stale=view.stale,
             )  # fmt: skip
         except EdgerouteError as exc:
@@ -375,6 +404,7 @@ class VehicleRuntime:
             log.info("re-plan %d (%s) of vehicle %s superseded by a newer plan", plan_id, reason.value, vehicle_id)
             return None
         state.plan_id, state.position = plan_id, 0
+        self.planned(vehicle_id, plan)
         if reason is replan.ReplanReason.ETA:
             state.last_eta_replan = time.time()
         message = plan_message(vehicle_id, plan_id, reason.value, route)

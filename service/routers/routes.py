@@ -87,7 +87,7 @@ async def create_route(
         degraded.append("no live state yet: free-flow travel times")
     # Inline on the event loop: a few milliseconds of CPU, less than a hop to a thread would cost.
     plan = planner.plan(
-        source, destination, view.snapshot, watcher.current,
+        source, destination, vehicles.planning_snapshot(view.snapshot, vehicle_id=trip_of), watcher.current,
         driver=preference, k=body.k, threshold=settings.similarity_threshold, stale=view.stale,
     )  # fmt: skip
     answer = route_public(plan, source_info, destination_info, view, degraded)
