@@ -125,6 +125,7 @@ def readiness(resources: Resources) -> tuple[bool, list[str], dict[str, Any]]:
             "route_choice": resources.planner.choice,
             "k": resources.planner.k,
             "load_charge_s": resources.planner.generator.settings.load_charge_s,
+            "load_charge_usage": resources.settings.load_charge_usage,
         },
     }
     return not reasons, reasons, checks

@@ -100,7 +100,9 @@ def test_readyz_needs_fresh_state_and_a_model(api_factory: Any) -> None:
     ready = api.client.get("/readyz")
     assert ready.status_code == 200 and ready.json()["ready"] is True
     settings = api.resources.settings
-    assert ready.json()["planner"] == {"route_choice": settings.route_choice, "k": settings.k, "load_charge_s": settings.load_charge_s}
+    assert ready.json()["planner"] == {
+        "route_choice": settings.route_choice, "k": settings.k, "load_charge_s": settings.load_charge_s, "load_charge_usage": "snapshot",
+    }  # fmt: skip
     old = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1)
     old.wall_time = time.time() - 10.0
     api.feed(old)
