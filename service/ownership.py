@@ -73,13 +73,18 @@ async def use_vehicle(
     """
     timeout_s = 2 * settings.redis_timeout_s
     ttl_s = settings.vehicle_owner_ttl_s
-    listed = check_listed(principal, vehicle_id)
+    listed = check_listed(principal, vehicle_id, settings, read=not register)
     if register:
         if listed is not None:
             claimant = listed
         else:
             claimant = VehicleOwner(key_id=principal.key_id, driver_id=driver_id if principal.is_operator else principal.driver_id)
         owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
+        if listed is not None and owner != listed:
+            # Registered before the listing (or its driver) changed: the listing decides. Only the
+            # listed key and operators get here, so dropping the stale owner and trip hurts no one.
+            await bounded(trips.release(vehicle_id), timeout_s)
+            owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
         if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
             runtime.forget(vehicle_id)
         if not principal.owns(owner):
@@ -100,14 +105,21 @@ async def use_vehicle(
     return owner
 
 
-def check_listed(principal: Principal, vehicle_id: str) -> VehicleOwner | None:
-    """The owner the node lists for ``vehicle_id`` (None: not listed); 403 when a vehicle key may
-    not use it: it is listed for another key, or the key has a list and the id is not on it."""
+def check_listed(principal: Principal, vehicle_id: str, settings: Settings, *, read: bool = False) -> VehicleOwner | None:
+    """The owner the node lists for ``vehicle_id`` (None: not listed). A vehicle key may not use
+    it when it is listed for another key, when the key has a list without it, or, with
+    ``EDGEROUTE_LISTED_VEHICLES_ONLY``, when it is listed for no key: 403, or for a read
+    (``read``) the 404 of an unregistered id, so that reading tells nothing of the listing either."""
     listed = principal.listed_vehicles.get(vehicle_id)
     if principal.is_operator:
         return listed
-    allowed = vehicle_id in principal.vehicles if principal.vehicles is not None else listed is None
+    if principal.vehicles is not None:
+        allowed = vehicle_id in principal.vehicles
+    else:
+        allowed = listed is None and not settings.listed_vehicles_only
     if not allowed:
+        if read:
+            raise no_trip(vehicle_id)
         raise ProblemError(
             403,
             f"this vehicle key may not use vehicle id {vehicle_id!r}: EDGEROUTE_VEHICLE_KEYS lists the ids each key may use",

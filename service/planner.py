@@ -236,6 +236,9 @@ class _BaseEntry:
     qnet: RouteQNetwork
     edge_attr: torch.Tensor
     base: BasePass
+    snapshot: Snapshot
+    """The snapshot itself: two snapshots of one seq may differ (a planning snapshot with the node's
+    own trips as its ``future_usage``, ``service.usage``), and holding it keeps its identity unique."""
 
 
 def _snapshot_key(snapshot: Snapshot) -> tuple[int, float, float]:
@@ -467,7 +470,7 @@ class Planner:
         key = _snapshot_key(snapshot)
         with self._lock:
             entry = self._cache.get(model.ref)
-            if entry is not None and entry.snapshot_key == key and entry.qnet is model.qnet:
+            if entry is not None and entry.snapshot is snapshot and entry.qnet is model.qnet:
                 self._cache.move_to_end(model.ref)
                 return entry.edge_attr, entry.base
         edge_attr = self.features.edge_attr(snapshot)
@@ -478,7 +481,7 @@ class Planner:
         )
         with torch.inference_mode():
             base = model.qnet.base_pass(graph)
-        fresh = _BaseEntry(key, float(snapshot.wall_time), model.qnet, edge_attr, base)
+        fresh = _BaseEntry(key, float(snapshot.wall_time), model.qnet, edge_attr, base, snapshot)
         with self._lock:
             current = self._cache.get(model.ref)
             # A request on an older snapshot must not evict the base pass of a newer one.

@@ -97,6 +97,9 @@ class Settings(BaseSettings):
     """Largest bundle or trajectory upload; bigger ones get 413."""
     async_upload_bytes: int = Field(default=1024 * 1024, ge=0)
     """Trajectory uploads larger than this are profiled in the background and answered 202 with a job."""
+    listed_vehicles_only: bool = False
+    """Vehicle keys may use only the vehicle ids EDGEROUTE_VEHICLE_KEYS lists for them (``KEY=DRIVER:V1+V2``):
+    no id is first come, first served, so no key can claim or probe an id of another's."""
     vehicle_owner_ttl_s: float = Field(default=86_400.0, ge=60, le=30 * 86_400)
     """How long a vehicle id stays registered to the key that first used it, after its last use
     (a route, telemetry, a stream opened): an id nobody uses for this long can be claimed again."""

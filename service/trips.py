@@ -191,5 +191,5 @@ async def register_trip(
         answer["degraded"].append(f"trip not registered: a newer plan than {plan_id} is the vehicle's trip (GET /v1/vehicles/{vehicle_id}/trip)")
         return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": False}
     vehicles.forget(vehicle_id)
-    vehicles.planned(vehicle_id, plan)
+    vehicles.planned(vehicle_id, plan_id, plan)
     return {"vehicle_id": vehicle_id, "plan_id": plan_id, "registered": True}

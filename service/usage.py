@@ -26,6 +26,7 @@ EXPIRY_MIN_S = 300.0
 
 @dataclass
 class _Trip:
+    plan_id: int
     edges: np.ndarray  # the plan's edge indices
     position: int  # index of the vehicle's current edge in ``edges``
     expires_at: float
@@ -43,19 +44,21 @@ class TripUsage:
         """Grows with every change, so a caller can tell whether the counts moved."""
         self._planning: tuple[Snapshot, tuple[int, str | None], Snapshot] | None = None  # (live, (version, without), derived)
 
-    def planned(self, vehicle_id: str, edges: Sequence[int], eta_s: float) -> None:
-        """A plan (new or re-planned) for ``vehicle_id``: it replaces the vehicle's former one."""
+    def planned(self, vehicle_id: str, plan_id: int, edges: Sequence[int], eta_s: float) -> None:
+        """Plan ``plan_id`` (new or re-planned) for ``vehicle_id``: it replaces the vehicle's former one."""
         self.ended(vehicle_id)
+        self._expire()
         array = np.asarray(edges, dtype=np.int64)
         now = self._clock()
-        trip = _Trip(array, 0, now + max(2.0 * float(eta_s), float(eta_s) + EXPIRY_MIN_S))
+        trip = _Trip(int(plan_id), array, 0, now + max(2.0 * float(eta_s), float(eta_s) + EXPIRY_MIN_S))
         self._trips[vehicle_id] = trip
         self._add(trip, 1)
 
-    def advanced(self, vehicle_id: str, position: int) -> None:
-        """The vehicle reported the edge at ``position`` of its plan."""
+    def advanced(self, vehicle_id: str, plan_id: int, position: int) -> None:
+        """The vehicle reported the edge at ``position`` of plan ``plan_id`` (a plan another worker
+        made is not the one counted here, and is ignored)."""
         trip = self._trips.get(vehicle_id)
-        if trip is None or position <= trip.position:
+        if trip is None or trip.plan_id != plan_id or position <= trip.position:
             return
         self._add(trip, -1)
         trip.position = min(int(position), len(trip.edges) - 1)
@@ -69,10 +72,13 @@ class TripUsage:
 
     def counts(self) -> np.ndarray:
         """(E,) int32 counts, after dropping trips past their expiry; a copy."""
+        self._expire()
+        return self._counts.copy()
+
+    def _expire(self) -> None:
         now = self._clock()
         for vehicle_id in [v for v, t in self._trips.items() if t.expires_at < now]:
             self.ended(vehicle_id)
-        return self._counts.copy()
 
     def __len__(self) -> int:
         return len(self._trips)

@@ -148,10 +148,13 @@ class VehicleRuntime:
             return self.usage.planning_snapshot(live, without=vehicle_id)
         return live
 
-    def planned(self, vehicle_id: str, plan: RoutePlan) -> None:
-        """A plan became the vehicle's trip: count its edges from now on."""
-        index = self._resources().network.edge_index
-        self.usage.planned(vehicle_id, [index[e] for e in plan.edges], plan.eta_s)
+    def planned(self, vehicle_id: str, plan_id: int, plan: RoutePlan) -> None:
+        """Plan ``plan_id`` became the vehicle's trip: with ``EDGEROUTE_LOAD_CHARGE_USAGE=trips``,
+        count its edges from now on (nothing is kept otherwise)."""
+        resources = self._resources()
+        if resources.settings.load_charge_usage == "trips":
+            index = resources.network.edge_index
+            self.usage.planned(vehicle_id, plan_id, [index[e] for e in plan.edges], plan.eta_s)
 
     @property
     def locator(self) -> EdgeLocator:
@@ -336,7 +339,7 @@ class VehicleRuntime:
             position = edges.index(edge_id, state.position) if edge_id in edges[state.position :] else edges.index(edge_id)
             state.position = position
             if self._usage is not None:
-                self._usage.advanced(vehicle_id, position)
+                self._usage.advanced(vehicle_id, trip.plan_id, position)
             profile = await self._profile(state, trip.driver_id)
             derived = profile.derived if profile is not None else None
             road = replan.road_attributes(network, view.snapshot, edge)
@@ -404,7 +407,7 @@ class VehicleRuntime:
             log.info("re-plan %d (%s) of vehicle %s superseded by a newer plan", plan_id, reason.value, vehicle_id)
             return None
         state.plan_id, state.position = plan_id, 0
-        self.planned(vehicle_id, plan)
+        self.planned(vehicle_id, plan_id, plan)
         if reason is replan.ReplanReason.ETA:
             state.last_eta_replan = time.time()
         message = plan_message(vehicle_id, plan_id, reason.value, route)

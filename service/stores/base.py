@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 import math
 from collections.abc import AsyncIterator, Awaitable
 from dataclasses import asdict, dataclass, fields
@@ -30,6 +31,8 @@ from service.errors import StoreUnavailableError
 
 
 T = TypeVar("T")
+
+log = logging.getLogger("edgeroute.service.stores")
 
 
 async def bounded(awaitable: Awaitable[T], timeout_s: float) -> T:
@@ -78,6 +81,16 @@ def ttl_seconds(ttl_s: float) -> int:
     if isinstance(ttl_s, bool) or not isinstance(ttl_s, (int, float)) or not math.isfinite(ttl_s) or ttl_s <= 0:
         raise ValueError(f"a ttl must be a finite number of seconds > 0, got {ttl_s!r}")
     return math.ceil(ttl_s)
+
+
+def decode_record(cls: Any, text: str | bytes, what: str) -> Any:
+    """``cls.from_dict`` of a stored JSON record; None (logged) for one this version cannot read,
+    so a broken record reads as a missing one rather than failing every request that touches it."""
+    try:
+        return cls.from_dict(json.loads(text))
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        log.warning("ignoring an unreadable stored %s: %s", what, exc)
+        return None
 
 
 def _from_known(cls: type[T], data: dict[str, Any]) -> T:

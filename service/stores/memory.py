@@ -28,6 +28,7 @@ from service.stores.base import (
     TripRecord,
     VehicleOwner,
     check_id,
+    decode_record,
     check_job_id,
     encode_json,
     ttl_seconds,
@@ -52,7 +53,7 @@ class MemoryProfileStore:
 
     async def get(self, driver_id: str) -> ProfileRecord | None:
         text = self._profiles.get(check_id(driver_id, "driver id"))
-        return None if text is None else ProfileRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(ProfileRecord, text, f"profile of driver {driver_id!r}")
 
     async def put(self, driver_id: str, profile: ProfileRecord) -> None:
         check_id(driver_id, "driver id")
@@ -74,7 +75,7 @@ class MemoryTripStore:
 
     async def get(self, vehicle_id: str) -> TripRecord | None:
         text = self._trips.get(check_id(vehicle_id, "vehicle id"))
-        return None if text is None else TripRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(TripRecord, text, f"trip of vehicle {vehicle_id!r}")
 
     async def put(self, vehicle_id: str, trip: TripRecord) -> bool:
         check_id(vehicle_id, "vehicle id")
@@ -201,7 +202,7 @@ class MemoryJobStore:
 
     async def get(self, job_id: str) -> JobRecord | None:
         text = self._jobs.get(check_job_id(job_id))
-        return None if text is None else JobRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(JobRecord, text, f"record of job {job_id!r}")
 
     def __len__(self) -> int:
         """Records held, the expired ones not yet pruned included (for tests)."""

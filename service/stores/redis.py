@@ -53,6 +53,7 @@ from service.stores.base import (
     TripRecord,
     VehicleOwner,
     check_id,
+    decode_record,
     encode_json,
     ttl_seconds,
 )
@@ -148,7 +149,7 @@ class RedisProfileStore:
 
     async def get(self, driver_id: str) -> ProfileRecord | None:
         text = await self._backend.call(self._backend.client.hget(self._key, check_id(driver_id, "driver id")))
-        return None if text is None else ProfileRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(ProfileRecord, text, f"profile of driver {driver_id!r}")
 
     async def put(self, driver_id: str, profile: ProfileRecord) -> None:
         check_id(driver_id, "driver id")
@@ -222,7 +223,7 @@ class RedisTripStore:
 
     async def get(self, vehicle_id: str) -> TripRecord | None:
         text = await self._backend.call(self._backend.client.get(self._trip(vehicle_id)))
-        return None if text is None else TripRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(TripRecord, text, f"trip of vehicle {vehicle_id!r}")
 
     async def put(self, vehicle_id: str, trip: TripRecord) -> bool:
         key = self._trip(vehicle_id)
@@ -292,7 +293,7 @@ class RedisJobStore:
 
     async def get(self, job_id: str) -> JobRecord | None:
         text = await self._backend.call(self._backend.client.get(self._key(job_id)))
-        return None if text is None else JobRecord.from_dict(json.loads(text))
+        return None if text is None else decode_record(JobRecord, text, f"record of job {job_id!r}")
 
 
 # KEYS: records, archives, versions, generation. ARGV: ref, record JSON, archive, version, channel.

@@ -257,12 +257,13 @@ LISTED_KEYS = {ALICE_KEY: "alice:car-a1+car-a2", BOB_KEY: "bob", UNBOUND_KEY: ":
 
 def test_a_listed_vehicle_is_its_keys_alone(api_factory: Any) -> None:
     api: Api = api_factory(vehicle_api_keys=LISTED_KEYS)
-    # Nobody else can take a listed id, used or not, and the answer does not say which.
+    # Nobody else can take a listed id, used or not, and the answer does not say which; a read is
+    # the 404 of an id nobody registered.
     for vehicle in ("car-a1", "car-a2"):
         for role in ("bob", "unbound"):
             assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id=vehicle), headers=ROLES[role]), 403)
             assert_problem(api.client.get(f"/v1/vehicles/{vehicle}/events", headers=ROLES[role]), 403)
-            assert_problem(api.client.get(f"/v1/vehicles/{vehicle}/trip", headers=ROLES[role]), 403)
+            assert_problem(api.client.get(f"/v1/vehicles/{vehicle}/trip", headers=ROLES[role]), 404)
     # A listed key uses only its own ids.
     assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-free"), headers=ROLES["alice"]), 403)
     assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="van-1"), headers=ROLES["alice"]), 403)
@@ -275,6 +276,33 @@ def test_a_listed_vehicle_is_its_keys_alone(api_factory: Any) -> None:
     trip = api.client.get("/v1/vehicles/car-a2/trip", headers=ROLES["alice"])
     assert trip.status_code == 200 and trip.json()["driver_id"] == "alice", trip.text
     assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="van-1", driver_id="alice"), headers=OPERATOR), 409)
+
+
+def test_a_listing_overrides_an_owner_registered_before_it(api_factory: Any) -> None:
+    from service.stores.base import VehicleOwner
+
+    api: Api = api_factory(vehicle_api_keys=LISTED_KEYS)
+    # Bob registered car-a1 before the operator listed it for Alice (the store outlives a restart).
+    bob = api.resources.keys.identify(BOB_KEY)
+    assert bob is not None
+    api.client.portal.call(api.resources.stores.trips.claim, "car-a1", VehicleOwner(bob.key_id, "bob"), 3600.0)  # type: ignore[union-attr]
+    assert_problem(api.client.get("/v1/vehicles/car-a1/trip", headers=ROLES["alice"]), 404)  # not hers yet: no trip of hers
+    mine = api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a1"), headers=ROLES["alice"])
+    assert mine.status_code == 200 and mine.json()["trip"]["registered"], mine.text
+    trip = api.client.get("/v1/vehicles/car-a1/trip", headers=ROLES["alice"]).json()
+    assert trip["driver_id"] == "alice" and trip["plan_id"] >= 1
+    assert_problem(api.client.get("/v1/vehicles/car-a1/trip", headers=ROLES["bob"]), 404)
+
+
+def test_with_listed_vehicles_only_no_id_is_first_come(api_factory: Any) -> None:
+    api: Api = api_factory(vehicle_api_keys={**LISTED_KEYS, UNBOUND2_KEY: ""}, listed_vehicles_only=True)
+    for role in ("bob", "unbound2"):  # keys with no list may use no vehicle
+        assert_problem(api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-free"), headers=ROLES[role]), 403)
+        assert_problem(api.client.get("/v1/vehicles/car-free/events", headers=ROLES[role]), 403)
+        assert_problem(api.client.get("/v1/vehicles/car-a1/trip", headers=ROLES[role]), 404)
+        assert api.client.post("/v1/routes", json=route_body(api), headers=ROLES[role]).status_code == 200  # routes without a vehicle
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="car-a1"), headers=ROLES["alice"]).json()["trip"]["registered"]
+    assert api.client.post("/v1/routes", json=route_body(api, vehicle_id="van-1"), headers=ROLES["unbound"]).json()["trip"]["registered"]
 
 
 def test_vehicle_key_listings_are_checked_at_start_up() -> None:

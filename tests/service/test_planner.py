@@ -4,6 +4,7 @@ an edge, the base-pass cache under threads, errors, and the smoke test."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from pathlib import Path
@@ -609,3 +610,27 @@ def test_load_charge_steers_model_and_greedy_but_not_the_fastest_and_shortest_pe
         assert charged["greedy"].generator.path_from_edges(edges, snapshot).actual_time == pytest.approx(unloaded.actual_time + load[edges].sum())
         moved += plan.edges != plain_greedy.plan(source, destination, snapshot, models).edges
     assert moved > 0  # on a busy snapshot the charge changes some of greedy's routes
+
+
+def test_two_snapshots_of_one_seq_get_their_own_base_pass(network: RoadNetwork, models: ModelSet, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A planning snapshot with the node's own trips as its future_usage (service.usage) shares the
+    # live snapshot's seq and times; the model must still read its own edge features.
+    planner = Planner(network, k=4)
+    model = models.generic
+    seen: list[torch.Tensor] = []
+    original = model.qnet.base_pass
+
+    def counting(graph: Any) -> Any:
+        seen.append(graph.edge_attr)
+        return original(graph)
+
+    monkeypatch.setattr(model.qnet, "base_pass", counting)
+    live = busy_snapshot(network, 12, seq=5).freeze()
+    own = dataclasses.replace(live, future_usage=np.zeros(network.num_edges, np.int32)).freeze()
+    source, destination = routable_pairs(network, 1, seed=12)[0]
+    planner.plan(source, destination, live, models)
+    plan = planner.plan(source, destination, own, models)
+    planner.plan(source, destination, own, models)  # cached
+    assert len(seen) == 2 and seen[1] is planner.features.edge_attr(own) and not torch.equal(seen[0], seen[1])
+    expected = full_q_values(planner, model, plan, own, destination)
+    assert [c["q_value"] for c in plan.candidates] == pytest.approx(expected, abs=1e-4)

@@ -865,3 +865,13 @@ async def test_an_owner_read_renews_only_for_the_key_that_holds_the_id(trips_and
     await elapse(1.3)
     assert await trips.owner("veh-5", None) is None
     assert await trips.owner("veh-6", None) == ALICE_OWNER
+
+
+async def test_a_stored_record_this_version_cannot_read_is_missing_not_an_error(caplog: pytest.LogCaptureFixture) -> None:
+    trips = MemoryTripStore()
+    trips._trips.put("veh-1", '{"plan_id": 1, "edges": ["e1"], "edge_times": [1.0, 2.0]}', 60)  # written by hand, broken
+    trips._trips.put("veh-2", '{"plan_id": 2}', 60)  # no vehicle id or edges
+    assert await trips.get("veh-1") is None and await trips.get("veh-2") is None
+    assert "unreadable stored trip of vehicle 'veh-1'" in caplog.text
+    await trips.put("veh-1", TripRecord("veh-1", 3, ("e1",)))
+    assert (await trips.get("veh-1")).plan_id == 3

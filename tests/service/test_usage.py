@@ -27,14 +27,15 @@ from tests.networks import two_edge_network
 def test_a_trip_counts_the_edges_ahead_of_its_vehicle_until_it_ends() -> None:
     now = [0.0]
     usage = TripUsage(6, clock=lambda: now[0])
-    usage.planned("a", [0, 1, 2, 1], eta_s=100.0)  # a loop: edge 1 counts once
-    usage.planned("b", [3, 2], eta_s=50.0)
+    usage.planned("a", 1, [0, 1, 2, 1], eta_s=100.0)  # a loop: edge 1 counts once
+    usage.planned("b", 1, [3, 2], eta_s=50.0)
     assert usage.counts().tolist() == [0, 1, 2, 0, 0, 0]  # the current (first) edge is not ahead
-    usage.advanced("a", 2)
+    usage.advanced("a", 1, 2)
     assert usage.counts().tolist() == [0, 1, 1, 0, 0, 0]
-    usage.advanced("a", 1)  # a sample from behind changes nothing
+    usage.advanced("a", 1, 1)  # a sample from behind changes nothing
+    usage.advanced("a", 7, 3)  # nor one on a plan another worker made
     assert usage.counts().tolist() == [0, 1, 1, 0, 0, 0]
-    usage.planned("a", [2, 4], eta_s=10.0)  # a re-plan replaces the former plan
+    usage.planned("a", 2, [2, 4], eta_s=10.0)  # a re-plan replaces the former plan
     assert usage.counts().tolist() == [0, 0, 1, 0, 1, 0]
     usage.ended("b")
     usage.ended("nobody")
@@ -50,8 +51,8 @@ def test_the_planning_snapshot_is_the_live_one_with_these_counts_but_the_vehicle
     net = two_edge_network()
     live = Snapshot.free_flow(net, seq=4).freeze()
     usage = TripUsage(net.num_edges)
-    usage.planned("a", [0, 1], eta_s=30.0)
-    usage.planned("b", [0, 1], eta_s=30.0)
+    usage.planned("a", 1, [0, 1], eta_s=30.0)
+    usage.planned("b", 1, [0, 1], eta_s=30.0)
     planned = usage.planning_snapshot(live)
     assert planned.frozen and planned.seq == 4 and planned.future_usage.tolist() == [0, 2]
     assert np.array_equal(planned.travel_time, live.travel_time) and live.future_usage.tolist() == [0, 0]
@@ -76,7 +77,8 @@ def test_with_trips_usage_a_route_is_charged_for_the_nodes_own_trips_only(api_fa
     assert runtime.planning_snapshot(api.resources.live.snapshot(), vehicle_id="car-1").future_usage.sum() == 0
     assert api.client.post("/v1/vehicles/car-1/telemetry", json={"edge": edges[-1], "speed": 0.0}, headers=UNBOUND).json()["arrived"]
     assert runtime.usage.counts().sum() == 0  # arrived: nothing ahead
-    # The default counts the snapshot's future_usage, as the bridge publishes it.
+    # The default counts the snapshot's future_usage, as the bridge publishes it, and keeps no trips.
     default: Api = api_factory()
+    start_trip(default, "car-2")
     live = default.resources.live.snapshot()
-    assert default.resources.vehicles.planning_snapshot(live) is live
+    assert default.resources.vehicles.planning_snapshot(live) is live and len(default.resources.vehicles.usage) == 0
