@@ -231,7 +231,8 @@ def sequential(url: str, bodies: list[dict[str, Any]]) -> tuple[list[float], int
     with httpx.Client(base_url=url, headers=HEADERS, timeout=30) as client:
         for body in bodies:
             started = time.perf_counter()
-            response = client.post("/v1/routes", json=body)
+            # Trips for many drivers go through the operator key, as in raw_request.
+            response = client.post("/v1/routes", json=body, headers={"X-API-Key": OPERATOR_KEY} if "driver_id" in body else None)
             elapsed = time.perf_counter() - started
             if response.status_code == 200:
                 samples.append(elapsed)
