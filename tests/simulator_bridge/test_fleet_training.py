@@ -160,3 +160,24 @@ def test_fleet_train_and_compare_refuse_bad_input_in_one_line(scenario: Scenario
     assert len(err) == 4 and all(line.startswith("edgeroute: error: ") for line in err), err
     assert "is a preference bundle" in err[0] and "--load-charge-s -1" in err[1] and "choose from" in err[2] and "overwrite" in err[3]
     assert not (tmp_path / "c.json").exists()
+
+
+def test_an_episode_on_the_routed_vehicles_usage_sees_only_their_routes(scenario: Scenario) -> None:
+    from models.paths import CandidateGenerator
+    from models.rewards import RewardWeights
+
+    seen: dict[str, list[tuple[str, int]]] = {"all": [], "routed": []}
+    for usage in ("all", "routed"):
+
+        def first_candidate(request: FleetRequest, _usage: str = usage) -> int:
+            seen[_usage].append((request.vehicle_id, int(request.snapshot.future_usage.sum())))
+            return 0
+
+        fleet_training.run_fleet_episode(
+            scenario, "evening", scale=1.0, share=0.3, seed=7, window_s=60.0, drain_s=60.0, generator=CandidateGenerator(scenario.network),
+            features=None, weights=RewardWeights.GENERIC, k=1, policy=first_candidate, policy_name="fastest", future_usage=usage,  # type: ignore[arg-type]
+        )  # fmt: skip
+    # The same trips; the first routed vehicle sees no routed vehicle ahead of it, but the background's routes in SUMO's count.
+    assert [v for v, _ in seen["all"]] == [v for v, _ in seen["routed"]] and len(seen["all"]) > 1
+    assert seen["routed"][0][1] == 0 < seen["all"][0][1]
+    assert all(mine <= every for (_, mine), (_, every) in zip(seen["routed"], seen["all"]))
