@@ -79,12 +79,9 @@ async def use_vehicle(
             claimant = listed
         else:
             claimant = VehicleOwner(key_id=principal.key_id, driver_id=driver_id if principal.is_operator else principal.driver_id)
-        owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
-        if listed is not None and owner != listed:
-            # Registered before the listing (or its driver) changed: the listing decides. Only the
-            # listed key and operators get here, so dropping the stale owner and trip hurts no one.
-            await bounded(trips.release(vehicle_id), timeout_s)
-            owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s), timeout_s)
+        # A listed id's owner is its listing's, even one registered before the listing (or its
+        # driver) changed: only the listed key and operators get here, so displacing hurts no one.
+        owner, fresh = await bounded(trips.claim(vehicle_id, claimant, ttl_s, replace=listed is not None), timeout_s)
         if fresh and runtime is not None:  # the store dropped the former owner's trip with the claim
             runtime.forget(vehicle_id)
         if not principal.owns(owner):

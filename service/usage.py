@@ -55,9 +55,12 @@ class TripUsage:
         self._add(trip, 1)
 
     def advanced(self, vehicle_id: str, plan_id: int, position: int) -> None:
-        """The vehicle reported the edge at ``position`` of plan ``plan_id`` (a plan another worker
-        made is not the one counted here, and is ignored)."""
+        """The vehicle reported the edge at ``position`` of plan ``plan_id``. A sample of an older
+        plan is ignored; one of a newer plan (another worker's) ends the count of the former."""
         trip = self._trips.get(vehicle_id)
+        if trip is not None and plan_id > trip.plan_id:
+            self.ended(vehicle_id)  # a newer plan (another worker's) is the vehicle's trip now
+            return
         if trip is None or trip.plan_id != plan_id or position <= trip.position:
             return
         self._add(trip, -1)
@@ -88,6 +91,7 @@ class TripUsage:
         ``without`` (a re-plan must not charge the vehicle for its own route). Frozen; rebuilt only
         when the snapshot, the counts or ``without`` changed since the last call."""
         counts = self.counts()
+        without = without if without in self._trips else None  # nothing of its own counted: the shared snapshot
         key = (self.version, without)
         cached = self._planning
         if cached is not None and cached[0] is live and cached[1] == key:

@@ -362,9 +362,10 @@ class TripStore(Protocol):
         """Let the vehicle's trip expire within ``ttl_s`` (its vehicle arrived); never lengthens it."""
         ...
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
-        """Make ``owner`` the vehicle's owner unless it has one: (the owner of record, whether this
-        call registered it).
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float, *, replace: bool = False) -> tuple[VehicleOwner, bool]:
+        """Make ``owner`` the vehicle's owner unless it has one (with ``replace``, unless it is
+        ``owner`` already: a listed vehicle's key displaces any other): (the owner of record,
+        whether this call registered it).
 
         The first claim wins, across workers. A claim that registers the id also deletes the trip
         stored under it (a former owner's), in the same atomic step, so no new owner ever sees it.

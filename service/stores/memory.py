@@ -83,7 +83,8 @@ class MemoryTripStore:
         plan_id = trip.plan_id
         # No await from the comparison to the write: atomic among the loop's tasks, like the Redis script.
         stored = self._trips.get(vehicle_id)
-        if stored is not None and json.loads(stored).get("plan_id", -1) > plan_id:
+        current = None if stored is None else decode_record(TripRecord, stored, f"trip of vehicle {vehicle_id!r}")
+        if current is not None and current.plan_id > plan_id:  # an unreadable record is no reference
             return False
         self._trips.put(vehicle_id, text, self._trip_ttl)
         return True
@@ -100,12 +101,12 @@ class MemoryTripStore:
     async def retire(self, vehicle_id: str, ttl_s: float) -> None:
         self._trips.shorten(check_id(vehicle_id, "vehicle id"), ttl_seconds(ttl_s))
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float, *, replace: bool = False) -> tuple[VehicleOwner, bool]:
         vehicle_owner_key(vehicle_id)  # refuses exactly the ids the Redis store cannot name
         lifetime = ttl_seconds(ttl_s)
         # No await from the read to the writes: the first claim wins, as with the Redis script.
         text = self._owners.get(vehicle_id)
-        fresh = text is None
+        fresh = text is None or (replace and text != owner.to_json())
         if fresh:
             text = owner.to_json()
             self._trips.pop(vehicle_id)

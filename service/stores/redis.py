@@ -176,12 +176,16 @@ return 1
 """
 
 
-# KEYS: the vehicle's owner key, its trip key. ARGV: owner JSON, ttl (s), the claimant's key id.
-# Returns {1 when this call registered the owner (and deleted the vehicle's trip) else 0, owner JSON};
-# the registration is renewed only for the key that holds it.
+# KEYS: the vehicle's owner key, its trip key. ARGV: owner JSON, ttl (s), the claimant's key id,
+# "1" to replace any other owner held. Returns {1 when this call registered the owner (and deleted
+# the vehicle's trip) else 0, owner JSON}; the registration is renewed only for the key that holds it.
 _CLAIM_LUA = """
 local fresh = 0
 if redis.call('SET', KEYS[1], ARGV[1], 'NX', 'EX', ARGV[2]) then
+  fresh = 1
+  redis.call('DEL', KEYS[2])
+elseif ARGV[4] == '1' and redis.call('GET', KEYS[1]) ~= ARGV[1] then
+  redis.call('SET', KEYS[1], ARGV[1], 'EX', ARGV[2])
   fresh = 1
   redis.call('DEL', KEYS[2])
 end
@@ -231,6 +235,10 @@ class RedisTripStore:
         plan_id = trip.plan_id
         # One script: another worker's write cannot land between the comparison and this one.
         stored = await self._backend.call(self._put_script(keys=[key], args=[text, plan_id, self._trip_ttl]))
+        if stored != 1 and await self.get(vehicle_id) is None:
+            # Refused by a record this version cannot read (it reads as no trip): it is no reference.
+            await self._backend.call(self._backend.client.delete(key))
+            stored = await self._backend.call(self._put_script(keys=[key], args=[text, plan_id, self._trip_ttl]))
         return stored == 1
 
     async def delete(self, vehicle_id: str) -> bool:
@@ -249,10 +257,11 @@ class RedisTripStore:
         # EXPIRE ... LT (never lengthen) needs Redis 7.0 or newer.
         await self._backend.call(self._backend.client.expire(self._trip(vehicle_id), ttl_seconds(ttl_s), lt=True))
 
-    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float) -> tuple[VehicleOwner, bool]:
+    async def claim(self, vehicle_id: str, owner: VehicleOwner, ttl_s: float, *, replace: bool = False) -> tuple[VehicleOwner, bool]:
         key = vehicle_owner_key(check_id(vehicle_id, "vehicle id"), self._backend.namespace)
         # One script: the owner, the deletion of a former owner's trip and the renewal land together.
-        fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=[owner.to_json(), ttl_seconds(ttl_s), owner.key_id]))
+        args = [owner.to_json(), ttl_seconds(ttl_s), owner.key_id, "1" if replace else "0"]
+        fresh, text = await self._backend.call(self._claim_script(keys=[key, self._trip(vehicle_id)], args=args))
         return VehicleOwner.from_json(text), fresh == 1
 
     async def owner(self, vehicle_id: str, ttl_s: float | None, *, renew_for: str | None = None) -> VehicleOwner | None:

@@ -875,3 +875,39 @@ async def test_a_stored_record_this_version_cannot_read_is_missing_not_an_error(
     assert "unreadable stored trip of vehicle 'veh-1'" in caplog.text
     await trips.put("veh-1", TripRecord("veh-1", 3, ("e1",)))
     assert (await trips.get("veh-1")).plan_id == 3
+    # An unreadable record is no reference for the next write, whatever plan id it claims.
+    for broken in ('{"plan_id": 99}', "not json", "[1, 2]", '{"plan_id": "9"}'):
+        trips._trips.put("veh-3", broken, 60)
+        assert await trips.put("veh-3", TripRecord("veh-3", 1, ("e1",))) is True
+        assert (await trips.get("veh-3")).plan_id == 1
+
+
+@pytest.mark.redis
+async def test_redis_overwrites_a_stored_trip_it_cannot_read(redis_url: str) -> None:
+    import redis.asyncio as aioredis
+
+    from models.keys import trip_key
+
+    namespace = fresh_namespace()
+    client = aioredis.Redis.from_url(redis_url)
+    try:
+        async with await open_stores(redis_url, namespace=namespace, timeout_s=TIMEOUT_S) as stores:
+            await client.set(trip_key("veh-1", namespace), '{"plan_id": 99}')
+            assert await stores.trips.get("veh-1") is None
+            assert await stores.trips.put("veh-1", TripRecord("veh-1", 1, ("e1",))) is True
+            assert (await stores.trips.get("veh-1")).plan_id == 1
+    finally:
+        await client.aclose()
+
+
+async def test_a_replacing_claim_displaces_another_owner_and_its_trip_in_one_step(stores: Stores) -> None:
+    trips = stores.trips
+    assert await trips.claim("veh-9", OTHER_OWNER, DAY_S) == (OTHER_OWNER, True)
+    await trips.put("veh-9", trip_of(1, "e1", "veh-9"))
+    assert await trips.claim("veh-9", ALICE_OWNER, DAY_S) == (OTHER_OWNER, False)  # without replace the first claim stands
+    assert await trips.claim("veh-9", ALICE_OWNER, DAY_S, replace=True) == (ALICE_OWNER, True)
+    assert await trips.get("veh-9") is None and await trips.owner("veh-9", None) == ALICE_OWNER
+    await trips.put("veh-9", trip_of(2, "e2", "veh-9"))
+    # Replacing itself changes nothing: two concurrent claims of the listed key keep the trip.
+    claims = await asyncio.gather(*(trips.claim("veh-9", ALICE_OWNER, DAY_S, replace=True) for _ in range(3)))
+    assert claims == [(ALICE_OWNER, False)] * 3 and (await trips.get("veh-9")).plan_id == 2

@@ -33,8 +33,11 @@ def test_a_trip_counts_the_edges_ahead_of_its_vehicle_until_it_ends() -> None:
     usage.advanced("a", 1, 2)
     assert usage.counts().tolist() == [0, 1, 1, 0, 0, 0]
     usage.advanced("a", 1, 1)  # a sample from behind changes nothing
-    usage.advanced("a", 7, 3)  # nor one on a plan another worker made
+    usage.advanced("a", 0, 3)  # nor one of an older plan
     assert usage.counts().tolist() == [0, 1, 1, 0, 0, 0]
+    usage.planned("c", 4, [5, 5, 0], eta_s=10.0)
+    usage.advanced("c", 6, 1)  # a newer plan, made by another worker: this one's count ends
+    assert usage.counts().tolist() == [0, 1, 1, 0, 0, 0] and len(usage) == 2
     usage.planned("a", 2, [2, 4], eta_s=10.0)  # a re-plan replaces the former plan
     assert usage.counts().tolist() == [0, 0, 1, 0, 1, 0]
     usage.ended("b")
