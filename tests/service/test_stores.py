@@ -5,6 +5,7 @@ and a server killed with -9 and restarted on its append-only file."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import hashlib
 import math
@@ -360,20 +361,27 @@ async def test_memory_job_store_rounds_ttls_up_and_prunes_expired_records_on_put
     assert len(jobs) == 1 and await jobs.get("kept") is None
 
 
-@pytest.mark.redis
-async def test_redis_keeps_each_job_in_a_key_of_its_own_with_its_expiry(redis_url: str) -> None:
+@contextlib.asynccontextmanager
+async def redis_and_stores(redis_url: str) -> AsyncIterator[tuple[Any, Stores, str]]:
+    """A raw client of the test's redis-server, and stores on a fresh namespace of it."""
     import redis.asyncio as aioredis
 
     namespace = fresh_namespace()
     client = aioredis.Redis.from_url(redis_url)
     try:
         async with await open_stores(redis_url, namespace=namespace, timeout_s=TIMEOUT_S) as stores:
-            await stores.jobs.put(JOB_ID, job_of(JOB_ID), 3_600.5)
-            ttl = await client.ttl(job_key(JOB_ID, namespace))
-            assert 3_590 < ttl <= 3_601  # rounded up to whole seconds
-            assert await client.exists(profiles_key(namespace)) == 0  # nothing in the profile hash
+            yield client, stores, namespace
     finally:
         await client.aclose()
+
+
+@pytest.mark.redis
+async def test_redis_keeps_each_job_in_a_key_of_its_own_with_its_expiry(redis_url: str) -> None:
+    async with redis_and_stores(redis_url) as (client, stores, namespace):
+        await stores.jobs.put(JOB_ID, job_of(JOB_ID), 3_600.5)
+        ttl = await client.ttl(job_key(JOB_ID, namespace))
+        assert 3_590 < ttl <= 3_601  # rounded up to whole seconds
+        assert await client.exists(profiles_key(namespace)) == 0  # nothing in the profile hash
 
 
 # ---- bundle registry ----------------------------------------------------------------------------
@@ -884,20 +892,13 @@ async def test_a_stored_record_this_version_cannot_read_is_missing_not_an_error(
 
 @pytest.mark.redis
 async def test_redis_overwrites_a_stored_trip_it_cannot_read(redis_url: str) -> None:
-    import redis.asyncio as aioredis
-
     from models.keys import trip_key
 
-    namespace = fresh_namespace()
-    client = aioredis.Redis.from_url(redis_url)
-    try:
-        async with await open_stores(redis_url, namespace=namespace, timeout_s=TIMEOUT_S) as stores:
-            await client.set(trip_key("veh-1", namespace), '{"plan_id": 99}')
-            assert await stores.trips.get("veh-1") is None
-            assert await stores.trips.put("veh-1", TripRecord("veh-1", 1, ("e1",))) is True
-            assert (await stores.trips.get("veh-1")).plan_id == 1
-    finally:
-        await client.aclose()
+    async with redis_and_stores(redis_url) as (client, stores, namespace):
+        await client.set(trip_key("veh-1", namespace), '{"plan_id": 99}')
+        assert await stores.trips.get("veh-1") is None
+        assert await stores.trips.put("veh-1", TripRecord("veh-1", 1, ("e1",))) is True
+        assert (await stores.trips.get("veh-1")).plan_id == 1
 
 
 async def test_a_replacing_claim_displaces_another_owner_and_its_trip_in_one_step(stores: Stores) -> None:
