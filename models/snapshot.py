@@ -14,8 +14,7 @@ import json
 import math
 import struct
 import time
-from collections.abc import Sequence
-from collections.abc import Callable, Hashable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, TypeVar
 

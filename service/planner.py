@@ -231,19 +231,13 @@ class RoutePlan:
 class _BaseEntry:
     """A model's base pass on one snapshot, with the edge features it was computed from."""
 
-    snapshot_key: tuple[int, float, float]
-    wall_time: float
+    snapshot: Snapshot
+    """The snapshot itself, matched by identity: two snapshots of one seq may differ (a planning
+    snapshot with the node's own trips as its ``future_usage``, ``service.usage``; a restarted
+    bridge counting from 0 again), and holding it keeps its identity unique."""
     qnet: RouteQNetwork
     edge_attr: torch.Tensor
     base: BasePass
-    snapshot: Snapshot
-    """The snapshot itself: two snapshots of one seq may differ (a planning snapshot with the node's
-    own trips as its ``future_usage``, ``service.usage``), and holding it keeps its identity unique."""
-
-
-def _snapshot_key(snapshot: Snapshot) -> tuple[int, float, float]:
-    # seq alone is not enough: a restarted bridge counts from 0 again.
-    return (int(snapshot.seq), float(snapshot.wall_time), float(snapshot.sim_time))
 
 
 class Planner:
@@ -467,7 +461,6 @@ class Planner:
 
     def _base(self, model: ActiveModel, snapshot: Snapshot, path: CandidatePath) -> tuple[torch.Tensor, BasePass]:
         """The model's base pass on this snapshot, from the cache or computed now."""
-        key = _snapshot_key(snapshot)
         with self._lock:
             entry = self._cache.get(model.ref)
             if entry is not None and entry.snapshot is snapshot and entry.qnet is model.qnet:
@@ -481,11 +474,11 @@ class Planner:
         )
         with torch.inference_mode():
             base = model.qnet.base_pass(graph)
-        fresh = _BaseEntry(key, float(snapshot.wall_time), model.qnet, edge_attr, base, snapshot)
+        fresh = _BaseEntry(snapshot, model.qnet, edge_attr, base)
         with self._lock:
             current = self._cache.get(model.ref)
             # A request on an older snapshot must not evict the base pass of a newer one.
-            if current is None or current.qnet is not model.qnet or current.wall_time <= fresh.wall_time:
+            if current is None or current.qnet is not model.qnet or current.snapshot.wall_time <= snapshot.wall_time:
                 self._cache[model.ref] = fresh
                 self._cache.move_to_end(model.ref)
                 while len(self._cache) > MAX_CACHED_MODELS:
@@ -495,7 +488,7 @@ class Planner:
     def cached_base_refs(self) -> dict[str, int]:
         """Model ref -> snapshot seq of the base passes held (for tests and metrics)."""
         with self._lock:
-            return {ref: entry.snapshot_key[0] for ref, entry in self._cache.items()}
+            return {ref: int(entry.snapshot.seq) for ref, entry in self._cache.items()}
 
     def _geometry(self, edges: np.ndarray) -> tuple[list[tuple[float, float]], Literal["lonlat", "xy"]]:
         net = self.network

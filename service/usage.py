@@ -90,12 +90,13 @@ class TripUsage:
         """``live`` with ``future_usage`` replaced by these counts, leaving out the trip of vehicle
         ``without`` (a re-plan must not charge the vehicle for its own route). Frozen; rebuilt only
         when the snapshot, the counts or ``without`` changed since the last call."""
-        counts = self.counts()
+        self._expire()
         without = without if without in self._trips else None  # nothing of its own counted: the shared snapshot
         key = (self.version, without)
         cached = self._planning
         if cached is not None and cached[0] is live and cached[1] == key:
             return cached[2]
+        counts = self._counts.copy()
         own = self._trips.get(without) if without is not None else None
         if own is not None:
             np.subtract.at(counts, np.unique(own.edges[own.position + 1 :]), 1)
