@@ -11,11 +11,15 @@ back and profiled with the traffic log of the run (the node's recorded live stat
 * preferences at 1, 2, 4 and 8 h (prefixes of the same histories), route choice and the
   paper's normal-share rule beside it: correct / unknown / wrong per attribute for drivers with a
   preference, and for no-preference drivers how many attributes came out "none";
+* behaviour again on the same histories at half the sample rate and with the headway column
+  empty (``behaviour_variants``), since real loggers often give 1 Hz and no leader gap;
 * confident wrong answers (confidence >= 0.9 and wrong) of each method;
 * the issue's goals, each met or not.
 
     .venv/bin/python bench/drivers_heldout.py                   # writes bench/drivers_heldout.json
     .venv/bin/python bench/drivers_heldout.py --drivers 6 --hours 1 --out /tmp/quick.json
+    .venv/bin/python bench/drivers_heldout.py --keep /tmp/heldout    # also keep the histories ...
+    .venv/bin/python bench/drivers_heldout.py --reuse /tmp/heldout   # ... and profile them again, no SUMO
 """
 
 from __future__ import annotations
@@ -27,14 +31,15 @@ import platform
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from models.behaviour import classify_traversals
 from models.preferences import ATTRIBUTES
-from models.profiling import NORMAL_SHARE, ProfilingConfig, profile_driver, profile_trajectory_file
+from models.profiling import NORMAL_SHARE, OccupancyLog, ProfilingConfig, profile_driver, profile_trajectory_file
 from models.route_choice import NO_PREFERENCE, UNKNOWN
-from models.trajectory import read_trajectories
+from models.trajectory import TrajectoryRecords, read_trajectories
 from simulator_bridge.drivers import SyntheticDriverConfig, write_history
 from simulator_bridge.route_choice_drivers import AGGRESSIVE, NORMAL, SUMO_DEFAULTS, HeldoutConfig, draw_drivers, simulate_heldout_drivers
 from simulator_bridge.scenario import Scenario
@@ -44,13 +49,27 @@ CONFIDENT = 0.9
 MAP_ATTRIBUTES = ATTRIBUTES[:3]
 
 
-def behaviour(histories, drivers, network) -> dict[str, object]:
+#: Behaviour on degraded copies of the histories: (keep every n-th sample, keep the headway column).
+VARIANTS: dict[str, tuple[int, bool]] = {
+    "half rate": (2, True), "no headway": (1, False), "half rate, no headway": (2, False),
+}
+
+
+def degrade(records: TrajectoryRecords, every: int, headway: bool) -> TrajectoryRecords:
+    """Every ``every``-th sample; without ``headway`` the column is empty (read as no leader)."""
+    out = records.take(slice(None, None, every))
+    if not headway:
+        out.time_headway = np.full(len(out), np.inf)
+    return out
+
+
+def behaviour(histories, drivers, network, every: int = 1, headway: bool = True) -> dict[str, object]:
     """Traversal and driver accuracy of the classifier against each driver's style."""
     min_samples = ProfilingConfig().min_traversal_samples
     per_driver, flagged_normal, flagged_default, by_model = [], [], [], {"Krauss": [], "IDM": []}
     correct_traversals = total_traversals = 0
     for history, driver in zip(histories, drivers):
-        t = classify_traversals(history.records, network)
+        t = classify_traversals(degrade(history.records, every, headway), network)
         counted = (t.samples >= min_samples) & ~t.constrained
         flags = t.aggressive[counted]
         truth_aggressive = driver.style == AGGRESSIVE
@@ -115,6 +134,13 @@ def goals(result: dict[str, object], hours: list[float]) -> dict[str, dict[str, 
         "behaviour: normal traversals flagged <= 10 %": {"measured": b["normal_traversals_flagged"],
                                                          "met": b["normal_traversals_flagged"] is not None and b["normal_traversals_flagged"] <= 0.10},
     }
+    for name, v in result.get("behaviour_variants", {}).items():
+        hz = result["sample_hz"] / VARIANTS[name][0]
+        checks[f"behaviour ({name}, {hz:g} Hz): per-driver accuracy >= 95 %"] = {
+            "measured": v["driver_accuracy"], "met": v["driver_accuracy"] >= 0.95}
+        flagged = v["normal_traversals_flagged"]
+        checks[f"behaviour ({name}, {hz:g} Hz): normal traversals flagged <= 10 %"] = {
+            "measured": flagged, "met": flagged is not None and flagged <= 0.10}
     by_hours = {entry["hours"]: entry for entry in result["preferences"]}
     for attribute, at, need in [(a, 4.0, 0.9) for a in MAP_ATTRIBUTES] + [("traffic", 8.0, 0.8)]:
         if at not in by_hours:
@@ -142,6 +168,8 @@ def main() -> None:
     parser.add_argument("--hours", type=float, default=8.0)
     parser.add_argument("--seed", type=int, default=16016, help="seed of the drivers and SUMO (nothing was tuned on it)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "drivers_heldout.json")
+    parser.add_argument("--keep", type=Path, help="also write the histories and traffic log to this folder")
+    parser.add_argument("--reuse", type=Path, help="read the histories and log that --keep wrote instead of simulating")
     args = parser.parse_args()
 
     scenario = Scenario.load(args.scenario)
@@ -150,13 +178,23 @@ def main() -> None:
     drivers = draw_drivers(args.drivers, args.seed, config)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        histories, log = simulate_heldout_drivers(scenario, drivers, args.hours, args.seed, Path(tmp), config, progress=print)
+        folder = args.reuse or args.keep or Path(tmp)
+        if args.reuse:
+            histories = [SimpleNamespace(records=read_trajectories(folder / f"{d.driver_id}.csv", network)[0]) for d in drivers]
+            log = OccupancyLog.load(folder / "traffic.npz", network.num_edges)
+        else:
+            histories, log = simulate_heldout_drivers(scenario, drivers, args.hours, args.seed, Path(tmp), config, progress=print)
+            if args.keep:
+                args.keep.mkdir(parents=True, exist_ok=True)
+                log.save(args.keep / "traffic.npz")
         simulate_s = time.perf_counter() - started
         records = sum(len(h.records) for h in histories)
-        print(f"simulated {len(histories)} drivers x {args.hours} h: {records} records in {simulate_s:.1f} s")
+        print(f"{'read' if args.reuse else 'simulated'} {len(histories)} drivers x {args.hours} h: {records} records in {simulate_s:.1f} s")
         profile_s, round_trip_ok, full = 0.0, True, []
-        for history in histories:
-            csv_path, _ = write_history(tmp, history, network)
+        for history, driver in zip(histories, drivers):
+            csv_path = folder / f"{driver.driver_id}.csv"
+            if not args.reuse:
+                csv_path, _ = write_history(folder, history, network)
             back, report = read_trajectories(csv_path, network)
             round_trip_ok &= report.bad_count == 0 and len(back) == len(history.records)
             t0 = time.perf_counter()
@@ -169,7 +207,7 @@ def main() -> None:
     for hours in hours_grid:
         route, baseline, trips = [], [], []
         for history in histories:
-            first = int(round(hours * 3600.0 / history.config.step_length_s))
+            first = int(round(hours * 3600.0 / config.driving.step_length_s))
             p = profile_driver(history.records.take(slice(0, first)), network, log)
             route.append((p.preferences, p.confidence))
             baseline.append((p.baseline["preferences"], p.baseline["confidence"]))
@@ -184,9 +222,11 @@ def main() -> None:
         "sample_hz": 1.0 / config.driving.step_length_s, "periods": list(config.driving.periods),
         "config": {"effort_weight": list(config.effort_weight), "effort_noise": config.effort_noise,
                    "no_preference_share": config.no_preference_share, "aggressive_share": config.aggressive_share},
-        "simulate_s": round(simulate_s, 1), "records": records, "round_trip_ok": bool(round_trip_ok),
+        "simulate_s": None if args.reuse else round(simulate_s, 1), "histories_reused_from": str(args.reuse) if args.reuse else None, "records": records, "round_trip_ok": bool(round_trip_ok),
         "traffic_log_rows": len(log.times),
         "behaviour": behaviour(histories, drivers, network),
+        "behaviour_variants": {name: {k: v for k, v in behaviour(histories, drivers, network, every, headway).items()
+                                      if k != "per_driver"} for name, (every, headway) in VARIANTS.items()},
         "preferences": preferences,
         "profiles": {d.driver_id: {"truth": d.truth(), "route_choice": {k: p.to_dict()[k] for k in ("preferences", "confidence", "reasons", "trips")},
                                    "coefficients": (p.route_choice or {}).get("coefficients"), NORMAL_SHARE: p.baseline}
@@ -199,6 +239,7 @@ def main() -> None:
     partial.replace(args.out)  # never a half-written result
     print(json.dumps({k: result[k] for k in ("goals", "profiling")}, indent=1))
     print(json.dumps({k: v for k, v in result["behaviour"].items() if k != "per_driver"}, indent=1))
+    print(json.dumps(result["behaviour_variants"], indent=1))
 
 
 if __name__ == "__main__":

@@ -12,10 +12,11 @@ Design notes (thresholds and their sources): docs/architecture.md#models-behavio
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -201,6 +202,24 @@ class Traversals:
 
     def __len__(self) -> int:
         return len(self.start)
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["Traversals"], rows: Sequence[int]) -> "Traversals":
+        """Join the traversals of consecutive record blocks; ``rows[i]`` is block i's number of rows,
+        so that ``start``/``stop`` index the blocks as if they were concatenated."""
+        if not parts:
+            raise ValueError("concatenate needs at least one part")
+        offsets = np.concatenate([[0], np.cumsum(rows[:-1], dtype=np.int64)]).astype(np.int64)
+        joined = {}
+        for f in dataclasses.fields(cls):
+            values = [getattr(p, f.name) for p in parts]
+            if f.name in ("start", "stop"):
+                values = [v + off for v, off in zip(values, offsets)]
+            if any(v is None for v in values):
+                joined[f.name] = None
+            else:
+                joined[f.name] = np.concatenate(values)
+        return cls(**joined)
 
     @property
     def samples(self) -> np.ndarray:

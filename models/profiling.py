@@ -31,7 +31,9 @@ from models.route_choice import (
     NO_PREFERENCE, UNKNOWN, AlternativesFn, ConditionsLookup, RouteChoiceConfig, build_choices, fit_route_choice,
     trips_from_traversals,
 )
-from models.trajectory import ParseReport, TrajectoryRecords, read_trajectories
+from models.trajectory import (
+    DEFAULT_CHUNK_ROWS, ParseReport, TrajectoryRecords, check_some_usable, iter_matched_blocks, new_report,
+)
 
 TRAFFIC_AT: tuple[str, ...] = ("entry", "mean")
 ROUTE_CHOICE = "route-choice"
@@ -465,27 +467,43 @@ def profile_driver(
     config: ProfilingConfig = ProfilingConfig(),
     alternatives: AlternativesFn | None = None,
 ) -> DriverProfile:
-    """Classify every traversal of matched records and identify the driver's preference vector.
-
-    The normal-share rule always runs (its counts serve the live estimator); with
-    ``config.method == "route-choice"`` the route-choice fit gives the answer and the rule's answer
-    goes to ``baseline``. ``alternatives`` replaces the K-candidate generator (tests).
-    """
+    """Classify every traversal of matched records and identify the driver's preference vector
+    (:func:`profile_traversals`); ``alternatives`` replaces the K-candidate generator (tests)."""
     traversals = classify_traversals(records, network, thresholds)
+    return profile_traversals(traversals, records.trip[traversals.start], len(records), network, traffic,
+                              config=config, alternatives=alternatives)
+
+
+def profile_traversals(
+    traversals: Traversals,
+    trip: np.ndarray,
+    records: int,
+    network: RoadNetwork,
+    traffic: TrafficLookup | None = None,
+    *,
+    config: ProfilingConfig = ProfilingConfig(),
+    alternatives: AlternativesFn | None = None,
+) -> DriverProfile:
+    """Identify the driver's preference vector from classified traversals.
+
+    ``trip`` is each traversal's trip code and ``records`` the number of records behind them. The
+    normal-share rule always runs (its counts serve the live estimator); with
+    ``config.method == "route-choice"`` the route-choice fit gives the answer and the rule's answer
+    goes to ``baseline``.
+    """
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
     counted = long_enough & ~constrained
     codes = traversal_attribute_codes(traversals, network, traffic, config.traffic_high_occupancy, config.traffic_at)
     profile = identify_preferences(codes[counted], traversals.aggressive[counted], config)
-    profile.records = len(records)
+    profile.records = int(records)
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
     profile.short_traversals_skipped = int((~long_enough).sum())
     profile.constrained_traversals_skipped = int(constrained.sum())
     if config.method == NORMAL_SHARE:
         return profile
     settings = config.route_choice
-    trips, skipped = trips_from_traversals(traversals.edge, traversals.time_start, traversals.time_end,
-                                           records.trip[traversals.start], network, settings)
+    trips, skipped = trips_from_traversals(traversals.edge, traversals.time_start, traversals.time_end, trip, network, settings)
     choices = build_choices(trips, network, alternatives or candidate_alternatives(network, settings.k),
                             route_conditions(network, traffic))
     choices.skipped.update(skipped)
@@ -519,10 +537,25 @@ def profile_trajectory_file(
     *,
     thresholds: BehaviourThresholds = BehaviourThresholds(),
     config: ProfilingConfig = ProfilingConfig(),
+    chunk_rows: int = DEFAULT_CHUNK_ROWS,
+    alternatives: AlternativesFn | None = None,
 ) -> tuple[DriverProfile, ParseReport]:
     """Read, map-match and profile one driver's trajectory file (what the CLI and service call).
 
-    Raises TrajectoryError when under ``config.min_usable_share`` of the rows are usable."""
-    records, report = read_trajectories(path, network)
+    The file is streamed in blocks of whole trips (``iter_matched_blocks``): only the traversals
+    are kept, so memory does not grow with the file's rows. Raises TrajectoryError when under
+    ``config.min_usable_share`` of the rows are usable. ``alternatives`` as in :func:`profile_driver`."""
+    report = new_report(path)
+    parts: list[Traversals] = []
+    trips: list[np.ndarray] = []
+    rows: list[int] = []
+    for block in iter_matched_blocks(path, network, report, chunk_rows=chunk_rows):
+        traversals = classify_traversals(block, network, thresholds)
+        parts.append(traversals)
+        trips.append(block.trip[traversals.start])
+        rows.append(len(block))
+    check_some_usable(report)
     check_usable_share(report, config.min_usable_share)
-    return profile_driver(records, network, traffic, thresholds=thresholds, config=config), report
+    traversals = Traversals.concatenate(parts, rows)
+    return profile_traversals(traversals, np.concatenate(trips), report.usable_rows, network, traffic, config=config,
+                              alternatives=alternatives), report

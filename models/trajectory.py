@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import csv
 import gzip
+import heapq
 import io
 import json
 import math
 import zlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
@@ -148,27 +149,45 @@ class TrajectoryRecords:
         return {n: getattr(self, n) for n in self._ARRAYS}
 
 
+#: A report lists at most this many bad rows (the first ones, by line); it counts them all.
+MAX_LISTED_BAD_ROWS = 1_000
+
+
 @dataclass
 class ParseReport:
-    """What happened to every row of a trajectory file."""
+    """What happened to every row of a trajectory file.
+
+    ``bad_rows`` lists the first ``MAX_LISTED_BAD_ROWS`` bad rows by line, so that a huge file of
+    bad rows cannot fill the memory; ``bad_count`` counts them all."""
 
     path: str
     format: str  # "csv" or "jsonl"
     total_rows: int = 0
     usable_rows: int = 0
     map_matched_rows: int = 0
-    bad_rows: list[tuple[int, str]] = field(default_factory=list)  # (1-based line, reason), line order
+    bad_count: int = 0
+    _listed: list[tuple[int, str]] = field(default_factory=list, repr=False)  # max-heap by line: (-line, reason)
+
+    def add_bad(self, rows: Iterable[tuple[int, str]]) -> None:
+        """Count bad rows ``(1-based line, reason)``, keeping the first ones by line for the listing."""
+        for line, reason in rows:
+            self.bad_count += 1
+            if len(self._listed) < MAX_LISTED_BAD_ROWS:
+                heapq.heappush(self._listed, (-line, reason))
+            elif line < -self._listed[0][0]:
+                heapq.heapreplace(self._listed, (-line, reason))
 
     @property
-    def bad_count(self) -> int:
-        return len(self.bad_rows)
+    def bad_rows(self) -> list[tuple[int, str]]:
+        """The listed bad rows, ``(1-based line, reason)`` in line order."""
+        return sorted((-neg, reason) for neg, reason in self._listed)
 
     def summary(self, max_listed: int = 5) -> str:
         """One human-readable paragraph: counts and the first few bad lines."""
         text = f"{self.path}: {self.usable_rows} usable of {self.total_rows} rows"
         if self.map_matched_rows:
             text += f" ({self.map_matched_rows} map-matched from positions)"
-        if self.bad_rows:
+        if self.bad_count:
             listed = "; ".join(f"line {ln}: {why}" for ln, why in self.bad_rows[:max_listed])
             more = f"; and {self.bad_count - max_listed} more" if self.bad_count > max_listed else ""
             text += f"; {self.bad_count} bad: {listed}{more}"
@@ -521,10 +540,100 @@ def iter_trajectory_chunks(
                 bad: list[tuple[int, str]] = []
                 chunk = parser.parse(lines, raw, bad)
                 report.total_rows += len(lines) + len(wrong)
-                report.bad_rows.extend(sorted(bad + wrong))
+                report.add_bad(bad + wrong)
                 yield chunk
     except _READ_ERRORS as exc:
         raise _read_error(path, exc) from exc
+
+
+def iter_matched_blocks(
+    path: str | Path,
+    network: RoadNetwork,
+    report: ParseReport,
+    *,
+    chunk_rows: int = DEFAULT_CHUNK_ROWS,
+    matcher_config: MapMatchingConfig | None = None,
+    max_block_rows: int = 16 * DEFAULT_CHUNK_ROWS,
+) -> Iterator[TrajectoryRecords]:
+    """Stream a file as map-matched blocks, so a history of any size is read in bounded memory
+    (what :func:`read_trajectories` and the profiler consume).
+
+    A block ends where a trace does: before a new trip or after a time gap longer than the
+    matcher's ``max_gap_s``, where matching and traversals restart anyway, so the blocks give what
+    the whole file would. A trace longer than ``max_block_rows`` is cut where the block fills.
+    Blocks hold usable rows only; unmatched positions go into ``report`` as bad rows, and
+    ``report.usable_rows`` counts what was yielded.
+    """
+    from models.map_matching import MapMatchingConfig, chain_breaks
+
+    config = matcher_config or MapMatchingConfig()
+    pending: list[TrajectoryRecords] = []
+    pending_rows = 0
+    previous: TrajectoryRecords | None = None  # the last row read, to see a break at a chunk's first row
+    for chunk in iter_trajectory_chunks(path, network, report, chunk_rows):
+        if not len(chunk):
+            continue
+        joined = chunk if previous is None else TrajectoryRecords.concatenate([previous, chunk])
+        breaks = chain_breaks(joined.timestamp, joined.trip, config.max_gap_s)
+        if previous is None:
+            breaks[0] = False  # the file's first row: nothing before it to end
+        else:
+            breaks = breaks[1:]
+        starts = np.flatnonzero(breaks)  # rows of the chunk that start a new trace
+        previous = chunk.take(slice(len(chunk) - 1, None))
+        if len(starts) and pending_rows + int(starts[-1]) > 0:
+            cut = int(starts[-1])
+            block = TrajectoryRecords.concatenate([*pending, chunk.take(slice(0, cut))]) if cut else TrajectoryRecords.concatenate(pending)
+            yield from _usable(_match_block(block, report, network, config))
+            pending, pending_rows = [chunk.take(slice(cut, None))], len(chunk) - cut
+        else:
+            pending.append(chunk)
+            pending_rows += len(chunk)
+            if pending_rows > max_block_rows:
+                yield from _usable(_match_block(TrajectoryRecords.concatenate(pending), report, network, config))
+                pending, pending_rows = [], 0
+    if pending_rows:
+        yield from _usable(_match_block(TrajectoryRecords.concatenate(pending), report, network, config))
+
+
+def _usable(block: TrajectoryRecords) -> Iterator[TrajectoryRecords]:
+    if len(block):
+        yield block
+
+
+def _match_block(records: TrajectoryRecords, report: ParseReport, network: RoadNetwork, config: MapMatchingConfig) -> TrajectoryRecords:
+    """Map-match the rows of ``records`` that carry positions; drop (and report) those on no road."""
+    from models.map_matching import MapMatcher, chain_breaks
+
+    needs_match = records.edge < 0
+    if needs_match.any():
+        sub = records.take(needs_match)
+        result = MapMatcher.for_network(network, config).match(sub.x, sub.y, chain_breaks(sub.timestamp, sub.trip, config.max_gap_s))
+        records.edge[needs_match] = result.edge
+        unmatched = np.flatnonzero(needs_match)[result.edge < 0]
+        report.add_bad((int(records.line[i]), f"position ({records.x[i]:.1f}, {records.y[i]:.1f}) is more than "
+                        f"{config.search_radius_m:g} m from any road of this network") for i in unmatched)
+        report.map_matched_rows += int(needs_match.sum()) - len(unmatched)
+        if len(unmatched):
+            records = records.take(records.edge >= 0)
+    report.usable_rows += len(records)
+    return records
+
+
+def check_some_usable(report: ParseReport) -> None:
+    """TrajectoryError when the file gave no usable row."""
+    if not report.usable_rows:
+        detail = f"; {report.summary()}" if report.bad_count else ""
+        raise TrajectoryError(f"{report.path} has no usable rows ({report.total_rows} rows read){detail}")
+
+
+def new_report(path: str | Path) -> ParseReport:
+    """An empty report for ``path``, with its format when the file exists."""
+    path = Path(path)
+    report = ParseReport(path=str(path), format="csv")
+    if path.is_file():
+        report.format = detect_format(path)
+    return report
 
 
 def read_trajectories(
@@ -537,42 +646,13 @@ def read_trajectories(
     """Parse a whole trajectory file, map-match its positions, and report every bad row.
 
     Returns the usable records (all with an edge) and the report. Raises TrajectoryError when the
-    file is missing, unreadable, lacks required columns, or has no usable rows.
+    file is missing, unreadable, lacks required columns, or has no usable rows. Holds the whole
+    file; the profiler streams it with :func:`iter_matched_blocks` instead.
     """
-    path = Path(path)
-    report = ParseReport(path=str(path), format="csv")
-    if path.is_file():
-        report.format = detect_format(path)
-    parts = list(iter_trajectory_chunks(path, network, report, chunk_rows))
-    records = TrajectoryRecords.concatenate(parts) if parts else None
-    return _match_and_check(records, report, network, matcher_config)
-
-
-def _match_and_check(
-    records: TrajectoryRecords | None, report: ParseReport, network: RoadNetwork, matcher_config: MapMatchingConfig | None
-) -> tuple[TrajectoryRecords, ParseReport]:
-    from models.map_matching import MapMatcher, MapMatchingConfig, chain_breaks
-
-    if records is not None and len(records):
-        needs_match = records.edge < 0
-        if needs_match.any():
-            config = matcher_config or MapMatchingConfig()
-            sub = records.take(needs_match)
-            result = MapMatcher.for_network(network, config).match(sub.x, sub.y, chain_breaks(sub.timestamp, sub.trip, config.max_gap_s))
-            records.edge[needs_match] = result.edge
-            unmatched = np.flatnonzero(needs_match)[result.edge < 0]
-            for i in unmatched:
-                report.bad_rows.append((int(records.line[i]), f"position ({records.x[i]:.1f}, {records.y[i]:.1f}) is more than "
-                                        f"{config.search_radius_m:g} m from any road of this network"))
-            report.bad_rows.sort()
-            report.map_matched_rows = int(needs_match.sum()) - len(unmatched)
-            if len(unmatched):
-                records = records.take(records.edge >= 0)
-    report.usable_rows = 0 if records is None else len(records)
-    if records is None or not len(records):
-        detail = f"; {report.summary()}" if report.bad_rows else ""
-        raise TrajectoryError(f"{report.path} has no usable rows ({report.total_rows} rows read){detail}")
-    return records, report
+    report = new_report(path)
+    parts = list(iter_matched_blocks(path, network, report, chunk_rows=chunk_rows, matcher_config=matcher_config))
+    check_some_usable(report)
+    return TrajectoryRecords.concatenate(parts), report
 
 
 # ---- writing --------------------------------------------------------------------------------

@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from models.network import RoadNetwork
 from models.preferences import PreferenceVector
-from models.profiling import NORMAL_SHARE, ROUTE_CHOICE, DriverProfile, OccupancyLog, ProfilingConfig, profile_driver
+from models.profiling import (
+    NORMAL_SHARE, ROUTE_CHOICE, DriverProfile, OccupancyLog, ProfilingConfig, profile_driver, profile_trajectory_file,
+)
 from models.route_choice import (
     FEATURES,
     NO_PREFERENCE,
@@ -24,7 +27,7 @@ from models.route_choice import (
     route_features,
     trips_from_traversals,
 )
-from models.trajectory import TrajectoryRecords
+from models.trajectory import TrajectoryRecords, read_trajectories, write_trajectories
 
 CURVED = FEATURES.index("road_type=curved")
 
@@ -257,3 +260,17 @@ def test_a_round_trip_onto_its_first_edge_has_no_alternative() -> None:
     assert alternatives(0, 0, net.free_flow_time) == []
     routes = alternatives(0, 6, net.free_flow_time)
     assert routes and all(r[0] == 0 and r[-1] == 6 for r in routes)
+
+
+def test_a_streamed_file_profiles_as_the_whole_history(tmp_path: Path) -> None:
+    # The file API reads blocks of whole trips; in chunks of 37 rows every trip spans chunks, and
+    # the answer must be the one from all records at once.
+    net = ladder_network()
+    records = ladder_history(net, 3.0, trips=60, seed=2)
+    path = write_trajectories(tmp_path / "ladder.csv", records, net)
+    whole, _ = read_trajectories(path, net)
+    expected = profile_driver(whole, net, config=FAST, alternatives=ladder_alternatives(net))
+    streamed, report = profile_trajectory_file(path, net, config=FAST, chunk_rows=37, alternatives=ladder_alternatives(net))
+    assert report.usable_rows == len(records) == streamed.records
+    assert streamed.to_dict() == expected.to_dict()
+    assert streamed.trips == 60 and streamed.preferences["road_type"] == "curved"

@@ -14,9 +14,12 @@ import pytest
 from models.errors import EdgerouteError, TrajectoryError
 from models.network import RoadNetwork
 from models.trajectory import (
+    MAX_LISTED_BAD_ROWS,
     REQUIRED_FIELDS,
+    ParseReport,
     TrajectoryRecords,
     detect_format,
+    iter_matched_blocks,
     iter_trajectory_chunks,
     read_trajectories,
     to_float_column,
@@ -293,3 +296,35 @@ def test_csv_with_a_byte_order_mark(tmp_path: Path, net: RoadNetwork) -> None:
     path.write_bytes(("\ufeff" + HEADER + "\n" + row(0.0) + "\n").encode("utf-8"))
     records, report = read_trajectories(path, net)
     assert len(records) == 1 and report.bad_rows == []
+
+
+@pytest.mark.parametrize("chunk_rows", [15, 16])  # 15: a trip starts on a chunk's first row
+def test_positions_match_the_same_in_small_chunks(tmp_path: Path, net: RoadNetwork, chunk_rows: int) -> None:
+    # Blocks end where trips end, so a trip read across many chunks matches as it does whole.
+    header = ",".join(REQUIRED_FIELDS) + ",x,y,trip"
+    lines = [header] + [f"{i / 10},{i},0,0,0,,10,{5.0 + 8.5 * (i % 45)},{1.0 + (i % 3) * 0.5},t{i // 45}" for i in range(200)]
+    path = write(tmp_path, "xy.csv", lines)
+    whole, _ = read_trajectories(path, net)
+    chunked, report = read_trajectories(path, net, chunk_rows=chunk_rows)
+    assert report.usable_rows == len(whole) == 200
+    for col in ("edge", "timestamp", "trip", "line"):
+        assert np.array_equal(getattr(chunked, col), getattr(whole, col)), col
+
+
+def test_a_trace_longer_than_a_block_is_cut_where_it_fills(tmp_path: Path, net: RoadNetwork) -> None:
+    # One trip of 100 rows with a 10 s gap after row 45: a block ends at the gap (where matching
+    # and traversals restart anyway), and the 55 rows after it fill a block of at most 50.
+    times = [i / 10 + (10.0 if i >= 45 else 0.0) for i in range(100)]
+    path = write(tmp_path, "long.csv", [HEADER] + [row(t) for t in times])
+    report = ParseReport(path=str(path), format="csv")
+    blocks = list(iter_matched_blocks(path, net, report, chunk_rows=20, max_block_rows=50))
+    assert [len(b) for b in blocks] == [45, 55] and report.usable_rows == 100
+    assert np.array_equal(np.concatenate([b.line for b in blocks]), np.arange(2, 102))
+
+
+def test_a_report_lists_the_first_bad_rows_and_counts_them_all() -> None:
+    report = ParseReport(path="x.csv", format="csv")
+    report.add_bad((line, "bad") for line in range(MAX_LISTED_BAD_ROWS + 500, 1, -1))
+    assert report.bad_count == MAX_LISTED_BAD_ROWS + 499
+    assert [line for line, _ in report.bad_rows] == list(range(2, MAX_LISTED_BAD_ROWS + 2))
+    assert report.to_dict()["bad_count"] == MAX_LISTED_BAD_ROWS + 499
