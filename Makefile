@@ -36,8 +36,11 @@ chromium:
 run: $(DEFAULT_SCENARIO)/scenario.json
 	EDGEROUTE_SCENARIO_DIR=$(DEFAULT_SCENARIO) EDGEROUTE_PERIOD=$(PERIOD) $(BIN)/edgeroute serve
 
+# Two pytest workers, each test file on one of them (its module fixtures, e.g. the crop build, once);
+# TEST_WORKERS=0 runs in one process.
+TEST_WORKERS ?= 2
 test: $(DEFAULT_SCENARIO)/scenario.json redis-server chromium
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 # Benchmarks write JSON under bench/ (figures quoted in README.md). The first run builds the LuST crop
 # and full-map scenarios under scenarios/bench-* from ../shared/data/lust, which takes a while.

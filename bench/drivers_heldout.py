@@ -18,6 +18,7 @@ back and profiled with the traffic log of the run (the node's recorded live stat
 
     .venv/bin/python bench/drivers_heldout.py                   # writes bench/drivers_heldout.json
     .venv/bin/python bench/drivers_heldout.py --drivers 6 --hours 1 --out /tmp/quick.json
+    .venv/bin/python bench/drivers_heldout.py --hours 1 --sample-hz 10 --out bench/drivers_heldout_10hz.json
     .venv/bin/python bench/drivers_heldout.py --keep /tmp/heldout    # also keep the histories ...
     .venv/bin/python bench/drivers_heldout.py --reuse /tmp/heldout   # ... and profile them again, no SUMO
 """
@@ -168,13 +169,14 @@ def main() -> None:
     parser.add_argument("--hours", type=float, default=8.0)
     parser.add_argument("--seed", type=int, default=16016, help="seed of the drivers and SUMO (nothing was tuned on it)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "drivers_heldout.json")
+    parser.add_argument("--sample-hz", type=float, default=2.0, help="SUMO's step and the logging rate (the issue's probe used 10)")
     parser.add_argument("--keep", type=Path, help="also write the histories and traffic log to this folder")
     parser.add_argument("--reuse", type=Path, help="read the histories and log that --keep wrote instead of simulating")
     args = parser.parse_args()
 
     scenario = Scenario.load(args.scenario)
     network = scenario.network
-    config = HeldoutConfig(driving=SyntheticDriverConfig())
+    config = HeldoutConfig(driving=SyntheticDriverConfig(step_length_s=1.0 / args.sample_hz))
     drivers = draw_drivers(args.drivers, args.seed, config)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,9 @@ running on), then profiles it in a fresh process twice, side by side on the same
 
 * ``streamed``: ``profile_trajectory_file``, what the CLI and the service call (blocks of whole
   trips; only traversals are kept);
-* ``whole_file``: ``read_trajectories`` + ``profile_driver``, every record held at once.
+* ``whole_file``: ``read_trajectories`` + ``profile_driver``, every record held at once; with
+  ``--baseline-tree`` it runs the models of another checkout (the code before streaming), which
+  is the side-by-side the goal asks for.
 
 Each process reports its peak RSS (``ru_maxrss``) and wall time. Issue 16's goal: a 1 GB history
 in at most 1 GB of RSS, at the whole-file reader's records/s or better.
@@ -98,6 +100,7 @@ def main() -> None:
     parser.add_argument("--target-mb", type=float, default=1000.0, help="size of the history file (default ~1 GB)")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--modes", nargs="+", default=["streamed", "whole_file"], choices=["streamed", "whole_file"])
+    parser.add_argument("--baseline-tree", type=Path, help="run whole_file with the models of this checkout (the code before a change)")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("drivers_large.json"))
     parser.add_argument("--child", nargs=3, metavar=("MODE", "PATH", "LOG"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -113,8 +116,11 @@ def main() -> None:
                           "write_s": round(time.perf_counter() - t0, 1)}
         print(json.dumps(result["file"]))
         for mode in args.modes:
+            env = dict(os.environ)
+            if mode == "whole_file" and args.baseline_tree:
+                env["PYTHONPATH"] = str(args.baseline_tree.resolve())  # the code before streaming, e.g. a git worktree
             done = subprocess.run([sys.executable, __file__, "--seed", str(args.seed), "--child", mode, str(path), str(log_path)],
-                                  capture_output=True, text=True, check=False)
+                                  capture_output=True, text=True, check=False, env=env)
             if done.returncode != 0:
                 raise SystemExit(f"{mode} run failed:\n{done.stderr[-3000:]}")
             result[mode] = json.loads(done.stdout.strip().splitlines()[-1])
@@ -129,7 +135,11 @@ def main() -> None:
             goals["same profile"] = {"met": streamed["preferences"] == whole["preferences"]
                                      and streamed["traversals"] == whole["traversals"]}
         result["goals"] = goals
-    result["command"] = f"bench/drivers_large.py --target-mb {args.target_mb:g} --seed {args.seed} --modes {' '.join(args.modes)}"
+    if args.baseline_tree:
+        result["baseline_tree"] = {"path": str(args.baseline_tree), "commit": subprocess.run(
+            ["git", "-C", str(args.baseline_tree), "rev-parse", "HEAD"], capture_output=True, text=True, check=False).stdout.strip()}
+    result["command"] = (f"bench/drivers_large.py --target-mb {args.target_mb:g} --seed {args.seed} --modes {' '.join(args.modes)}"
+                         + (f" --baseline-tree {args.baseline_tree}" if args.baseline_tree else ""))
     write_json_report(args.out, result)
     print(f"wrote {args.out}")
 

@@ -37,6 +37,9 @@ from simulator_bridge.scenario import Scenario  # noqa: E402
 from simulator_bridge.state_bus import RedisStateBus  # noqa: E402
 
 
+NO_LIMIT = 100_000  # a max in flight no load here reaches
+
+
 def _bench_service() -> Any:
     """bench/service.py's helpers (its file name is the service package's, so it is loaded by path)."""
     spec = importlib.util.spec_from_file_location("bench_service", REPO / "bench" / "service.py")
@@ -46,12 +49,14 @@ def _bench_service() -> Any:
     return module
 
 
-async def _open_loop(port: int, requests: list[bytes], rate: float, timeout_s: float, read: Any) -> dict[str, int]:
+async def _open_loop(port: int, requests: list[bytes], rate: float, timeout_s: float, read: Any) -> dict[str, Any]:
     """Send ``requests`` at ``rate`` per second, each on a free connection (a new one when none is)."""
     idle: list[tuple[asyncio.StreamReader, asyncio.StreamWriter]] = []
-    outcome = {"ok": 0, "shed_503": 0, "late": 0, "other": 0}
+    outcome: dict[str, Any] = {"ok": 0, "shed_503": 0, "late": 0, "other": 0}
+    shed_s: list[float] = []
 
     async def one(request: bytes) -> None:
+        sent = time.perf_counter()
         connection = idle.pop() if idle else await asyncio.open_connection("127.0.0.1", port)
         try:
             status = await asyncio.wait_for(read(*connection, request), timeout_s)
@@ -60,6 +65,8 @@ async def _open_loop(port: int, requests: list[bytes], rate: float, timeout_s: f
             connection[1].close()  # the client gave up: the server sees it gone
             return
         outcome["ok" if status == 200 else "shed_503" if status == 503 else "other"] += 1
+        if status == 503:
+            shed_s.append(time.perf_counter() - sent)
         idle.append(connection)
 
     started = time.perf_counter()
@@ -72,6 +79,9 @@ async def _open_loop(port: int, requests: list[bytes], rate: float, timeout_s: f
     await asyncio.gather(*tasks)
     for _, writer in idle:
         writer.close()
+    if shed_s:
+        outcome["shed_503_p50_ms"] = round(float(np.median(shed_s)) * 1e3, 1)
+        outcome["shed_503_p90_ms"] = round(float(np.percentile(shed_s, 90)) * 1e3, 1)
     return outcome
 
 
@@ -109,6 +119,7 @@ def run(scenario_dir: Path, bundles_dir: Path, *, max_in_flight: int, factor: fl
         "max_in_flight": max_in_flight,
         "capacity_routes_per_s": round(capacity, 1),
         "capacity_p50_ms": round(float(np.median(samples)) * 1e3, 2),
+        "capacity_failures": failures,
         "offered_routes_per_s": round(rate, 1),
         "seconds": round(elapsed, 1),
         "outcome": outcome,
@@ -124,6 +135,7 @@ def main() -> int:
     parser.add_argument("--factor", type=float, default=2.0)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--client-timeout-s", type=float, default=1.0)
+    parser.add_argument("--pairs", type=int, default=2, help="runs of each setting, in ABBA order")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "overload.json")
     args = parser.parse_args()
     bs = _bench_service()
@@ -131,14 +143,23 @@ def main() -> int:
 
     results = []
     with throwaway_redis() as url:
-        # Interleaved, so that both settings meet the same machine load.
-        for limit in (8, 100_000, 8, 100_000):  # the default, and no limit in effect
+        # Interleaved and in both orders (ABBA), so that both settings meet the same machine load.
+        for limit in [8, NO_LIMIT] * (args.pairs // 2) + [NO_LIMIT, 8] * (args.pairs - args.pairs // 2):
             result = run(args.scenario, args.bundles, max_in_flight=limit, factor=args.factor, seconds=args.seconds, timeout_s=args.client_timeout_s, bs=bs, redis_url=url)
             print(result, flush=True)
             results.append(result)
+    # The node's capacity is measured the same way in every run (8 clients never exceed the limit);
+    # the goal compares the limited runs' goodput with the median capacity over all runs.
+    capacity = float(np.median([r["capacity_routes_per_s"] for r in results]))
+    limited = [r["goodput_routes_per_s"] for r in results if r["max_in_flight"] == 8]
+    unlimited = [r["goodput_routes_per_s"] for r in results if r["max_in_flight"] == NO_LIMIT]
     write_json_report(args.out, {
         "scenario": str(args.scenario), "factor": args.factor, "client_timeout_s": args.client_timeout_s, "runs": results,
+        "median_capacity_routes_per_s": round(capacity, 1),
+        "median_goodput_over_median_capacity": {"limit 8": round(float(np.median(limited)) / capacity, 3),
+                                                 "no limit": round(float(np.median(unlimited)) / capacity, 3)},
         "goal": "at 2x overload, goodput >= 80 % of capacity, and the excess gets a quick 503",
+        "command": f"bench/overload.py --factor {args.factor:g} --seconds {args.seconds:g} --pairs {args.pairs}",
     })  # fmt: skip
     return 0
 

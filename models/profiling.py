@@ -174,6 +174,9 @@ class DriverProfile:
     trips: int = 0
     baseline: dict[str, Any] | None = None
     route_choice: dict[str, Any] | None = None
+    traffic_source: str = "none"
+    """Where traffic came from: "lookup" (a log given to the profiler), "occupancy column" (the
+    records' own), or "none" (traffic is then unknown)."""
 
     @property
     def is_complete(self) -> bool:
@@ -219,7 +222,8 @@ class DriverProfile:
     def describe(self) -> str:
         """One line per attribute, for the CLI."""
         queued = f" ({self.constrained_traversals_skipped} queued ones not counted)" if self.constrained_traversals_skipped else ""
-        lines = [f"{self.traversals} traversals{queued}, {self.normal_share:.0%} normal, {self.hours:.2f} h of driving",
+        lines = [f"{self.traversals} traversals{queued}, {self.normal_share:.0%} normal, {self.hours:.2f} h of driving, "
+                 f"traffic from {self.traffic_source}",
                  f"method {self.method}" + (f", from {self.trips} trips with alternatives" if self.method == ROUTE_CHOICE else "")]
         baseline = (self.baseline or {}).get("preferences", {})
         for attribute in ATTRIBUTES:
@@ -233,13 +237,17 @@ class DriverProfile:
 class OccupancyLog:
     """Traffic lookup from a log of occupancy: ``occupancy[i, e]`` (0-1) held from ``times[i]`` on.
 
-    A traversal takes the latest log row at or before its time; before the first row it is unknown.
+    A traversal takes the latest log row at or before its time; before the first row it is unknown,
+    and so it is when that row is more than ``max_age_s`` older (None: a row holds for ever).
     ``travel_time`` (same shape, s), when given, times the alternatives of the route-choice method
     (:meth:`travel_time_at`); without it they take free-flow times.
     """
 
     def __init__(self, times: np.ndarray, occupancy: np.ndarray, high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY,
-                 travel_time: np.ndarray | None = None) -> None:
+                 travel_time: np.ndarray | None = None, max_age_s: float | None = None) -> None:
+        if max_age_s is not None and not max_age_s > 0:
+            raise ValueError(f"max_age_s must be positive or None, got {max_age_s}")
+        self.max_age_s = max_age_s
         self.times = np.asarray(times, dtype=np.float64)
         self.occupancy = np.asarray(occupancy, dtype=np.float32)
         if self.occupancy.ndim != 2 or self.occupancy.shape[0] != len(self.times):
@@ -286,11 +294,18 @@ class OccupancyLog:
 
     def travel_time_at(self, time_s: float) -> np.ndarray | None:
         """(E,) travel times of the log row held at ``time_s``; None without a travel-time log or before it."""
-        row = int(np.searchsorted(self.times, time_s, side="right")) - 1
+        row = int(self._rows(np.array([time_s], np.float64))[0])
         return None if self.travel_time is None or row < 0 else self.travel_time[row].astype(np.float64)
 
+    def _rows(self, timestamps: np.ndarray) -> np.ndarray:
+        """The log row held at each time; -1 before the first row or past ``max_age_s``."""
+        row = np.searchsorted(self.times, timestamps, side="right") - 1
+        if self.max_age_s is not None:
+            row[(row >= 0) & (timestamps - self.times[np.maximum(row, 0)] > self.max_age_s)] = -1
+        return row
+
     def __call__(self, edges: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
-        row = np.searchsorted(self.times, np.asarray(timestamps, dtype=np.float64), side="right") - 1
+        row = self._rows(np.asarray(timestamps, dtype=np.float64))
         codes = np.full(len(row), -1, dtype=np.int8)
         ok = row >= 0
         codes[ok] = self.occupancy[row[ok], np.asarray(edges)[ok]] >= self.high_occupancy
@@ -489,8 +504,11 @@ def profile_traversals(
     ``trip`` is each traversal's trip code and ``records`` the number of records behind them. The
     normal-share rule always runs (its counts serve the live estimator); with
     ``config.method == "route-choice"`` the route-choice fit gives the answer and the rule's answer
-    goes to ``baseline``.
+    goes to ``baseline``. A ``traffic`` lookup that knows none of the traversals' times (a log of
+    another day, or of another clock) is no source: the records' occupancy column is used instead.
     """
+    if traffic is not None and len(traversals) and (_traffic_codes(traffic(traversals.edge, traversals.time_start), len(traversals)) < 0).all():
+        traffic = None
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
     counted = long_enough & ~constrained
@@ -500,6 +518,8 @@ def profile_traversals(
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
     profile.short_traversals_skipped = int((~long_enough).sum())
     profile.constrained_traversals_skipped = int(constrained.sum())
+    has_occupancy = bool((~np.isnan(traversals.mean_occupancy)).any())
+    profile.traffic_source = "lookup" if traffic is not None else "occupancy column" if has_occupancy else "none"
     if config.method == NORMAL_SHARE:
         return profile
     settings = config.route_choice

@@ -569,18 +569,16 @@ def iter_matched_blocks(
     config = matcher_config or MapMatchingConfig()
     pending: list[TrajectoryRecords] = []
     pending_rows = 0
-    previous: TrajectoryRecords | None = None  # the last row read, to see a break at a chunk's first row
+    previous: tuple[float, int] | None = None  # (timestamp, trip) of the last row read
     for chunk in iter_trajectory_chunks(path, network, report, chunk_rows):
         if not len(chunk):
             continue
-        joined = chunk if previous is None else TrajectoryRecords.concatenate([previous, chunk])
-        breaks = chain_breaks(joined.timestamp, joined.trip, config.max_gap_s)
-        if previous is None:
-            breaks[0] = False  # the file's first row: nothing before it to end
-        else:
-            breaks = breaks[1:]
+        breaks = chain_breaks(chunk.timestamp, chunk.trip, config.max_gap_s)
+        # The chunk's first row starts a trace when it follows the previous chunk's last row so.
+        breaks[0] = previous is not None and bool(
+            chain_breaks(np.array([previous[0], chunk.timestamp[0]]), np.array([previous[1], chunk.trip[0]]), config.max_gap_s)[1])
         starts = np.flatnonzero(breaks)  # rows of the chunk that start a new trace
-        previous = chunk.take(slice(len(chunk) - 1, None))
+        previous = (float(chunk.timestamp[-1]), int(chunk.trip[-1]))
         if len(starts) and pending_rows + int(starts[-1]) > 0:
             cut = int(starts[-1])
             block = TrajectoryRecords.concatenate([*pending, chunk.take(slice(0, cut))]) if cut else TrajectoryRecords.concatenate(pending)

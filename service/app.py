@@ -40,6 +40,7 @@ from service.planner import Planner, prefers_incremental
 from service.registry_watcher import RegistryWatcher
 from service.routers import drivers, models as models_router, ops, routes, ui, vehicles
 from service.settings import Settings, load_settings
+from service.traffic_history import TrafficHistory
 from service.vehicles import VehicleRuntime
 from service.stores.base import BundleRecord
 
@@ -268,7 +269,9 @@ async def open_resources(settings: Settings) -> Resources:
             Planner, network, k=settings.k, incremental=prefers_incremental(network), choice=settings.route_choice,
             load_charge_s=settings.load_charge_s,
         )
-        live = LiveState(network, stale_after_s=settings.stale_after_s)
+        history = (TrafficHistory(interval_s=settings.traffic_history_interval_s, horizon_s=settings.traffic_history_hours * 3600.0)
+                   if settings.traffic_history_hours * 3600.0 >= settings.traffic_history_interval_s else None)
+        live = LiveState(network, stale_after_s=settings.stale_after_s, history=history)
         # The operator map's edge listing, built now so that no page load waits for it.
         await asyncio.to_thread(edge_listing, network)
         watcher = RegistryWatcher(stores.registry, network, planner, live.snapshot, poll_s=settings.registry_poll_s)

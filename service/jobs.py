@@ -19,6 +19,7 @@ from models.errors import EdgerouteError
 from models.network import RoadNetwork
 from models.profiling import profile_trajectory_file
 from service.stores.base import JobRecord, ProfileRecord, ProfileStore, bounded
+from service.traffic_history import TrafficHistory
 from service.trips import effective_preference
 
 if TYPE_CHECKING:  # service.deps imports this module
@@ -39,8 +40,13 @@ def profile_public(driver_id: str, record: ProfileRecord) -> dict[str, Any]:
     }
 
 
-def profile_file(path: Path, network: RoadNetwork) -> tuple[dict[str, Any], dict[str, Any]]:
-    profile, report = profile_trajectory_file(path, network)
+def profile_file(path: Path, network: RoadNetwork, history: TrafficHistory | None) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Profile an uploaded file against the node's traffic record (``TrafficHistory``), which a
+    history timed on another clock does not meet; its own occupancy column is used then."""
+    traffic = history.log() if history is not None else None
+    profile, report = profile_trajectory_file(path, network, traffic)
+    if profile.traffic_source == "lookup":
+        profile.traffic_source = "node live state"
     return profile.to_dict(), report.to_dict()
 
 
@@ -88,7 +94,7 @@ class JobRunner:
         profiles = resources.stores.profiles
         try:
             await self._record(replace(job, status="running"))
-            derived, report = await asyncio.to_thread(profile_file, path, resources.network)
+            derived, report = await asyncio.to_thread(profile_file, path, resources.network, resources.live.history)
             record = await store_derived(profiles, job.driver_id, derived, report)
             done = replace(job, status="done", finished_at=time.time(), report=report, profile=profile_public(job.driver_id, record))
             await self._record(done)

@@ -22,6 +22,7 @@ from models.network import RoadNetwork
 from models.paths import check_snapshot
 from models.snapshot import Snapshot
 from models.travel_time import TravelTimeSmoother
+from service.traffic_history import TrafficHistory
 
 log = logging.getLogger("edgeroute.service.state")
 
@@ -40,10 +41,13 @@ class StateView:
 class LiveState:
     """The newest snapshot of this node's network, with its staleness (see the module docstring)."""
 
-    def __init__(self, network: RoadNetwork, *, stale_after_s: float, clock: Callable[[], float] = time.time) -> None:
+    def __init__(self, network: RoadNetwork, *, stale_after_s: float, clock: Callable[[], float] = time.time,
+                 history: TrafficHistory | None = None) -> None:
         if not stale_after_s > 0:
             raise ValueError(f"stale_after_s must be positive, got {stale_after_s}")
         self.network = network
+        self.history = history
+        """Every accepted snapshot is offered to it: the traffic record that uploads are profiled against."""
         self.stale_after_s = float(stale_after_s)
         self._clock = clock
         self._latest: Snapshot | None = None
@@ -79,6 +83,8 @@ class LiveState:
         with self._lock:
             self._latest = smoothed
             self._unreachable = None
+        if self.history is not None:
+            self.history.observe(smoothed)
         return True
 
     def _reject(self, reason: str, message: str, *args: object) -> None:

@@ -115,6 +115,12 @@ class Settings(BaseSettings):
     outlast the longest job, whose "running" record is not rewritten until it ends. Rounded up to
     whole seconds (Redis ``EX``)."""
 
+    traffic_history_interval_s: float = Field(default=60.0, gt=0, le=3600)
+    """The node keeps a row of every edge's occupancy and travel time this often (the bridge's clock),
+    the traffic that uploaded histories are profiled against (docs/trajectories.md#traffic-for-uploads)."""
+    traffic_history_hours: float = Field(default=6.0, ge=0, le=48)
+    """How many hours of those rows the node keeps (0: none; uploads then use their own occupancy column)."""
+
     stale_after_s: float = Field(default=10.0, gt=0, le=3600)
     """Live state older than this (wall clock) is stale: routes say so and /readyz is false."""
     redis_timeout_s: float = Field(default=0.5, gt=0, le=30)

@@ -24,7 +24,7 @@ from fastapi import APIRouter, Path as PathParam, Request, Response
 from fastapi.responses import JSONResponse
 
 from models.preferences import PreferenceVector
-from service.deps import JobsDep, NetworkDep, Principal, ProfilesDep, SettingsDep, VehicleAuth
+from service.deps import JobsDep, LiveStateDep, NetworkDep, Principal, ProfilesDep, SettingsDep, VehicleAuth
 from service.errors import ProblemError
 from service.jobs import profile_file, profile_public, store_derived
 from service.schemas import ID_PATTERN, JobPublic, PreferencesCreate, PreferencesPublic, TrajectoryResultPublic
@@ -127,6 +127,7 @@ async def upload_trajectories(
     principal: VehicleAuth,
     settings: SettingsDep,
     network: NetworkDep,
+    live: LiveStateDep,
     profiles: ProfilesDep,
     jobs: JobsDep,
 ) -> Any:
@@ -140,7 +141,7 @@ async def upload_trajectories(
         job = await jobs.submit(driver_id, path)
         return JSONResponse(JobPublic(**job.to_dict()).model_dump(), status_code=202, headers={"Location": f"/v1/jobs/{job.job_id}"})
     try:
-        derived, report = await asyncio.to_thread(profile_file, path, network)
+        derived, report = await asyncio.to_thread(profile_file, path, network, live.history)
     finally:
         path.unlink(missing_ok=True)
     record = await store_derived(profiles, driver_id, derived, report)

@@ -302,6 +302,21 @@ def test_occupancy_log_lookup() -> None:
     assert list(got) == [-1, 1, 1, 0, 1]
     with pytest.raises(ValueError, match="increase"):
         OccupancyLog(np.array([1.0, 1.0]), np.zeros((2, 2)))
+    # With max_age_s a row holds for that long only: at 61 s the row of 60 s, at 200 s none.
+    aged = OccupancyLog(np.array([0.0, 60.0]), np.array([[0.1, 0.9], [0.5, 0.2]]), travel_time=np.ones((2, 2)), max_age_s=120.0)
+    assert list(aged(np.array([0, 0, 1]), np.array([61.0, 180.0, 200.0]))) == [1, 1, -1]
+    assert aged.travel_time_at(180.0) is not None and aged.travel_time_at(181.0) is None
+
+
+def test_a_lookup_that_knows_no_traversal_leaves_the_occupancy_column_as_the_source() -> None:
+    net = combo_network()
+    records, log = constructed_history(net)
+    assert profile_driver(records, net, log, config=BASELINE).traffic_source == "lookup"
+    elsewhere = OccupancyLog(log.times + 1e6, log.occupancy)  # another clock: no row before any traversal
+    profile = profile_driver(records, net, elsewhere, config=BASELINE)
+    assert profile.traffic_source == "occupancy column" and profile.preferences == PREFERRED
+    records.occupancy[:] = np.nan
+    assert profile_driver(records, net, elsewhere, config=BASELINE).traffic_source == "none"
 
 
 def test_occupancy_log_saves_and_loads(tmp_path: Path) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numpy as np
 import pytest
 from test_api_common import (  # noqa: F401  (fixtures)
     ALICE,
@@ -23,6 +24,8 @@ from test_api_common import (  # noqa: F401  (fixtures)
     shipped_dir,
     store,
 )
+
+from models.snapshot import Snapshot
 
 HEADER = "timestamp,longitudinal_position,lateral_position,longitudinal_acceleration,lateral_acceleration,time_headway,longitudinal_speed,edge,occupancy,trip"
 
@@ -212,7 +215,7 @@ def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: 
     portal = api.client.portal  # type: ignore[union-attr]
     release = threading.Event()
 
-    def slow_profile(path: Any, network: Any) -> Any:
+    def slow_profile(path: Any, network: Any, history: Any) -> Any:
         release.wait(30)
         raise AssertionError("the job should have been cancelled")
 
@@ -240,3 +243,24 @@ def test_jobs_cancelled_by_a_shutdown_are_failed_and_their_uploads_removed(api: 
         record = portal.call(runner.get, job.job_id)
         assert record.status == "failed" and "shut down" in record.error, record
     assert not never_started.exists() and not running.exists()
+
+
+def test_an_upload_without_occupancy_takes_traffic_from_the_nodes_record(api: Api) -> None:
+    # The node keeps a row of its live state a minute of the bridge's clock; a history on that
+    # clock is profiled against it, one on another clock finds no row and has no traffic source.
+    rows = history_rows(api, trips=6)
+    for row in rows:
+        row["occupancy"] = ""
+    for minute in range(int(rows[-1]["timestamp"] // 60) + 2):
+        snapshot = Snapshot.free_flow(api.network, seq=api.resources.live.seq + 1, sim_time=60.0 * minute)
+        snapshot.occupancy = np.full(api.network.num_edges, 0.5, np.float32)  # high traffic everywhere
+        api.feed(snapshot)
+    assert len(api.resources.live.history) == int(rows[-1]["timestamp"] // 60) + 2
+    body = api.client.post("/v1/drivers/alice/trajectories", content=as_csv(rows), headers={**ALICE, "content-type": "text/csv"}).json()
+    derived = body["profile"]["derived"]
+    assert derived["traffic_source"] == "node live state"
+    assert derived["counts"]["traffic"]["high"]["traversals"] == derived["traversals"] > 0
+    later = [{**row, "timestamp": row["timestamp"] + 86_400.0} for row in rows]  # a day on: no row holds then
+    body = api.client.post("/v1/drivers/alice/trajectories", content=as_csv(later), headers={**ALICE, "content-type": "text/csv"}).json()
+    assert body["profile"]["derived"]["traffic_source"] == "none"
+    assert body["profile"]["derived"]["counts"]["traffic"]["high"]["traversals"] == 0

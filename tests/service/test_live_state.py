@@ -10,6 +10,7 @@ import pytest
 
 from models.snapshot import Snapshot
 from service.live_state import LiveState
+from service.traffic_history import TrafficHistory
 from tests.networks import two_edge_network
 
 
@@ -73,3 +74,23 @@ def test_a_published_snapshot_is_checked_where_it_enters_and_never_per_request(m
         generator.candidates(0, net.num_junctions - 1, latest, 2)
         models.paths.edge_costs(net, latest)
     assert len(checks) == 1
+
+
+def test_the_traffic_history_keeps_a_row_an_interval_for_its_horizon_and_restarts_with_the_clock() -> None:
+    net = two_edge_network()
+    history = TrafficHistory(interval_s=60.0, horizon_s=180.0)
+    state = LiveState(net, stale_after_s=5.0, clock=lambda: 0.0, history=history)
+    assert history.log() is None
+    for seq, sim_time in enumerate([0.0, 30.0, 60.0, 150.0, 200.0, 260.0], start=1):  # rows at 0, 60, 150, 260
+        snapshot = Snapshot.free_flow(net, seq=seq, sim_time=sim_time)
+        snapshot.occupancy = np.array([sim_time / 1000.0, 0.5], np.float32)
+        assert state.publish(snapshot)
+    assert history.span() == (150.0, 260.0)  # 0 and 60 are more than 180 s before 260
+    log = history.log()
+    assert log is not None and log.times.tolist() == [150.0, 260.0]
+    assert log.occupancy[:, 0] == pytest.approx([0.15, 0.26]) and log.travel_time is not None
+    assert log.max_age_s == 120.0 and list(log(np.array([1, 1]), np.array([300.0, 381.0]))) == [1, -1]
+    assert state.publish(Snapshot.free_flow(net, seq=7, sim_time=5.0))  # a new simulation's clock
+    assert history.span() == (5.0, 5.0)
+    with pytest.raises(ValueError, match="interval_s"):
+        TrafficHistory(interval_s=60.0, horizon_s=30.0)
