@@ -144,7 +144,7 @@ def main() -> int:
     results = []
     with throwaway_redis() as url:
         # Interleaved and in both orders (ABBA), so that both settings meet the same machine load.
-        for limit in [8, NO_LIMIT] * (args.pairs // 2) + [NO_LIMIT, 8] * (args.pairs - args.pairs // 2):
+        for limit in [limit for pair in range(args.pairs) for limit in ((8, NO_LIMIT) if pair % 2 == 0 else (NO_LIMIT, 8))]:
             result = run(args.scenario, args.bundles, max_in_flight=limit, factor=args.factor, seconds=args.seconds, timeout_s=args.client_timeout_s, bs=bs, redis_url=url)
             print(result, flush=True)
             results.append(result)
@@ -159,6 +159,7 @@ def main() -> int:
         "median_goodput_over_median_capacity": {"limit 8": round(float(np.median(limited)) / capacity, 3),
                                                  "no limit": round(float(np.median(unlimited)) / capacity, 3)},
         "goal": "at 2x overload, goodput >= 80 % of capacity, and the excess gets a quick 503",
+        "server_http": "+".join(name for name in ("httptools", "uvloop") if importlib.util.find_spec(name)) or "h11+asyncio",
         "command": f"bench/overload.py --factor {args.factor:g} --seconds {args.seconds:g} --pairs {args.pairs}",
     })  # fmt: skip
     return 0

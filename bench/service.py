@@ -102,10 +102,10 @@ REQUESTS_PER_CONNECTION = 20
 BUDGET_S = 420.0
 
 
-def process_tree_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of ``pid`` and its live descendants (the uvicorn workers), from /proc."""
+def process_tree_cpu_s(pid: int, *, children: bool = True) -> float:
+    """User + system CPU seconds of ``pid`` and (``children``) its live descendants (the uvicorn workers), from /proc."""
     ticks = os.sysconf("SC_CLK_TCK")
-    children: dict[int, list[int]] = {}
+    descendants: dict[int, list[int]] = {}
     cpu: dict[int, float] = {}
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():
@@ -114,13 +114,14 @@ def process_tree_cpu_s(pid: int) -> float:
             fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue  # the process ended meanwhile
-        children.setdefault(int(fields[1]), []).append(int(entry.name))
+        descendants.setdefault(int(fields[1]), []).append(int(entry.name))
         cpu[int(entry.name)] = (int(fields[11]) + int(fields[12])) / ticks
     total, stack = 0.0, [pid]
     while stack:
         current = stack.pop()
         total += cpu.get(current, 0.0)
-        stack.extend(children.get(current, []))
+        if children:
+            stack.extend(descendants.get(current, []))
     return total
 
 
@@ -324,20 +325,53 @@ def route_bodies(network: RoadNetwork, count: int, seed: int, *, trips: bool = F
 # ---- one run ----------------------------------------------------------------------------------
 
 
+class _NoPublisher:
+    """Embedded mode's state comes from its own SUMO child; nothing to publish."""
+
+    published = None
+
+    def publish_once(self) -> None:
+        pass
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+def embedded_env(scenario_dir: Path, bundles_dir: Path, period: str) -> dict[str, str]:
+    """``edgeroute serve`` in embedded mode: memory stores, SUMO in a child process at real time."""
+    return {
+        "EDGEROUTE_SCENARIO_DIR": str(scenario_dir), "EDGEROUTE_BUNDLES_DIR": str(bundles_dir),
+        "EDGEROUTE_BUILD_SCENARIO": "false", "EDGEROUTE_PERIOD": period, "EDGEROUTE_BRIDGE_SPEED": "1",
+        "EDGEROUTE_VEHICLE_KEYS": VEHICLE_KEY, "EDGEROUTE_OPERATOR_KEYS": OPERATOR_KEY, "EDGEROUTE_TORCH_THREADS": "1",
+        "EDGEROUTE_MAX_IN_FLIGHT": "100000",
+    }  # fmt: skip
+
+
 def bench_run(
-    network: RoadNetwork, scenario_dir: Path, bundles_dir: Path, redis_url: str, *, workers: int, args: argparse.Namespace
+    network: RoadNetwork, scenario_dir: Path, bundles_dir: Path, redis_url: str, *, workers: int, args: argparse.Namespace,
+    mode: str = "edge",
 ) -> dict[str, Any]:
+    """One deployment timed. ``edge``: Redis stores, a synthetic congested snapshot published once a
+    second; ``embedded``: memory stores and the live state of the node's own SUMO child (whose CPU
+    is not the service's: ``server_cpu_ms_per_request`` leaves it out, but it shares the cores)."""
     namespace = f"bench-{uuid.uuid4().hex[:8]}"
     client = connect(redis_url)
-    bus = RedisStateBus(client, namespace=namespace)
-    snapshot = congested_snapshot(network, seed=0)
-    snapshot.seq = 0
-    publisher = SnapshotPublisher(bus, snapshot)
-    publisher.publish_once()
-    env = edge_node_env(
-        scenario_dir, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY,
-        EDGEROUTE_MAX_IN_FLIGHT="100000",  # raw capacity: bench/overload.py measures the admission limit
-    )
+    if mode == "embedded":
+        publisher: Any = _NoPublisher()
+        env = embedded_env(scenario_dir, bundles_dir, args.embedded_period)
+    else:
+        bus = RedisStateBus(client, namespace=namespace)
+        snapshot = congested_snapshot(network, seed=0)
+        snapshot.seq = 0
+        publisher = SnapshotPublisher(bus, snapshot)
+        publisher.publish_once()
+        env = edge_node_env(
+            scenario_dir, bundles_dir, redis_url, namespace, vehicle_key=VEHICLE_KEY, operator_key=OPERATOR_KEY,
+            EDGEROUTE_MAX_IN_FLIGHT="100000",  # raw capacity: bench/overload.py measures the admission limit
+        )
     load_before = load_average()
     service = ServiceProcess(env, workers=workers)
     started = time.monotonic()
@@ -353,9 +387,10 @@ def bench_run(
         # without httpx's own per-request cost (which the httpx figures include). The server's CPU
         # time over this batch, per request, is its cost on a core of its own; waiting for a core
         # taken by someone else does not count in it (it still varies by 10-20 % between runs here).
-        cpu_before = process_tree_cpu_s(service.process.pid)
+        children = mode != "embedded"  # embedded: the service is one process; its child is SUMO's bridge
+        cpu_before = process_tree_cpu_s(service.process.pid, children=children)
         raw_plain, raw_plain_failures, _ = concurrent(service.port, route_bodies(network, args.sequential, seed=1), clients=1)
-        server_cpu_ms = 1000.0 * (process_tree_cpu_s(service.process.pid) - cpu_before) / max(1, len(raw_plain) + raw_plain_failures)
+        server_cpu_ms = 1000.0 * (process_tree_cpu_s(service.process.pid, children=children) - cpu_before) / max(1, len(raw_plain) + raw_plain_failures)
         raw_trip, raw_trip_failures, _ = concurrent(service.port, route_bodies(network, args.sequential // 2, seed=2, trips=True), clients=1)
         many, many_failures, wall = concurrent(service.port, route_bodies(network, args.concurrent, seed=3), args.clients)
     finally:
@@ -363,8 +398,9 @@ def bench_run(
         service.close()
         client.close()
     return {
+        "mode": mode,
         "workers": workers,
-        "stores": "redis",
+        "stores": "memory" if mode == "embedded" else "redis",
         "service_ready_s": round(ready_s, 1),
         "snapshots_published": publisher.published,
         "sequential": {
@@ -405,6 +441,8 @@ def main() -> None:
     parser.add_argument("--concurrent", type=int, default=640, help="requests in the throughput batch")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="deployments to time")
     parser.add_argument("--only", nargs="+", default=None, help="network names to time (default: all that exist)")
+    parser.add_argument("--embedded", action="store_true", help="also time embedded mode (one worker, the node's own SUMO) where the scenario has demand")
+    parser.add_argument("--embedded-period", default="evening", help="the period embedded mode's SUMO simulates")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "service.json")
     args = parser.parse_args()
     began = time.monotonic()
@@ -459,6 +497,12 @@ def main() -> None:
                         f"load {run['load_average_before'][0]}->{run['load_average_after'][0]}",
                         flush=True,
                     )
+                if args.embedded and Scenario.load(scenario_dir).meta.get("periods"):
+                    print(f"{name}: embedded mode, {args.embedded_period}, 1 worker ...", flush=True)
+                    run = bench_run(network, scenario_dir, bundles_dir, redis.url, workers=1, args=args, mode="embedded")
+                    entry["runs"]["embedded-1-worker"] = run
+                    raw = run["sequential_minimal_client"]["plain"]
+                    print(f"  embedded: minimal client p50/p99 {raw['p50_ms']}/{raw['p99_ms']} ms (server CPU {raw['server_cpu_ms_per_request']} ms/request)", flush=True)
                 goals = GOALS.get(name)
                 if goals:
                     entry["goals_ms"] = goals

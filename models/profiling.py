@@ -175,8 +175,9 @@ class DriverProfile:
     baseline: dict[str, Any] | None = None
     route_choice: dict[str, Any] | None = None
     traffic_source: str = "none"
-    """Where traffic came from: "lookup" (a log given to the profiler), "occupancy column" (the
-    records' own), or "none" (traffic is then unknown)."""
+    """Where the traversals' traffic came from: "lookup" (a log given to the profiler; the service
+    names its own record "node live state"), "occupancy column" (the records' own), both
+    ("lookup and occupancy column": the column where the lookup knew no row), or "none"."""
 
     @property
     def is_complete(self) -> bool:
@@ -260,8 +261,11 @@ class OccupancyLog:
         self.high_occupancy = high_occupancy
 
     def save(self, path: str | Path) -> Path:
-        """Write the log as .npz (``times``, ``occupancy`` and, when present, ``travel_time``), atomically."""
-        arrays = {"times": self.times, "occupancy": self.occupancy}
+        """Write the log as .npz (``times``, ``occupancy``, ``high_occupancy``, and when set
+        ``travel_time`` and ``max_age_s``), atomically."""
+        arrays = {"times": self.times, "occupancy": self.occupancy, "high_occupancy": np.float64(self.high_occupancy)}
+        if self.max_age_s is not None:
+            arrays["max_age_s"] = np.float64(self.max_age_s)
         if self.travel_time is not None:
             arrays["travel_time"] = self.travel_time
         buffer = io.BytesIO()
@@ -288,7 +292,8 @@ class OccupancyLog:
             raise TrajectoryError(f"traffic log {path} has occupancy of shape {arrays['occupancy'].shape}, but the network "
                                   f"has {num_edges} edges; use a log recorded on this network")
         try:
-            return cls(arrays["times"], arrays["occupancy"], travel_time=arrays.get("travel_time"))
+            scalars = {k: float(arrays[k]) for k in ("high_occupancy", "max_age_s") if k in arrays}
+            return cls(arrays["times"], arrays["occupancy"], travel_time=arrays.get("travel_time"), **scalars)
         except ValueError as exc:
             raise TrajectoryError(f"traffic log {path}: {exc}") from None
 
@@ -300,7 +305,7 @@ class OccupancyLog:
     def _rows(self, timestamps: np.ndarray) -> np.ndarray:
         """The log row held at each time; -1 before the first row or past ``max_age_s``."""
         row = np.searchsorted(self.times, timestamps, side="right") - 1
-        if self.max_age_s is not None:
+        if self.max_age_s is not None and len(self.times):
             row[(row >= 0) & (timestamps - self.times[np.maximum(row, 0)] > self.max_age_s)] = -1
         return row
 
@@ -339,20 +344,30 @@ def traversal_attribute_codes(
     """(T, 4) int8 codes of each traversal's environment vector h (``VOCABULARY`` positions; -1 unknown).
 
     ``traffic_at``: "entry" reads traffic at the traversal's start (lookup) or first sample
-    (occupancy column), "mean" at its mid time or as the mean over its samples.
+    (occupancy column), "mean" at its mid time or as the mean over its samples. The lookup answers
+    where it knows the time; the records' occupancy column, where they have one, fills the rest.
     """
-    if traffic_at not in TRAFFIC_AT:
-        raise ValueError(f"traffic_at must be one of {', '.join(TRAFFIC_AT)}; got {traffic_at!r}")
-    entry = traffic_at == "entry"
     edge = traversals.edge
     codes = np.empty((len(edge), len(ATTRIBUTES)), dtype=np.int8)
     codes[:, :3] = static_attribute_codes(network, edge)
-    if traffic is not None:
-        codes[:, 3] = _traffic_codes(traffic(edge, traversals.time_start if entry else traversals.time_mid), len(edge))
-    else:
-        occ = traversals.entry_occupancy if entry and traversals.entry_occupancy is not None else traversals.mean_occupancy
-        codes[:, 3] = np.where(np.isnan(occ), -1, occ >= high_occupancy)
+    column, looked_up = traffic_codes_by_source(traversals, traffic, high_occupancy, traffic_at)
+    codes[:, 3] = column if looked_up is None else np.where(looked_up >= 0, looked_up, column)
     return codes
+
+
+def traffic_codes_by_source(
+    traversals: Traversals, traffic: TrafficLookup | None, high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY, traffic_at: str = "entry",
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Each traversal's traffic code (1 high, 0 low, -1 unknown) from the records' occupancy column,
+    and from the lookup (None without one); see :func:`traversal_attribute_codes`."""
+    if traffic_at not in TRAFFIC_AT:
+        raise ValueError(f"traffic_at must be one of {', '.join(TRAFFIC_AT)}; got {traffic_at!r}")
+    entry = traffic_at == "entry"
+    occ = traversals.entry_occupancy if entry and traversals.entry_occupancy is not None else traversals.mean_occupancy
+    column = np.where(np.isnan(occ), -1, occ >= high_occupancy).astype(np.int8)
+    if traffic is None:
+        return column, None
+    return column, _traffic_codes(traffic(traversals.edge, traversals.time_start if entry else traversals.time_mid), len(traversals))
 
 
 def _stratified_choice(attribute_codes: np.ndarray, col: int, normal: np.ndarray, eligible: list[int],
@@ -504,11 +519,15 @@ def profile_traversals(
     ``trip`` is each traversal's trip code and ``records`` the number of records behind them. The
     normal-share rule always runs (its counts serve the live estimator); with
     ``config.method == "route-choice"`` the route-choice fit gives the answer and the rule's answer
-    goes to ``baseline``. A ``traffic`` lookup that knows none of the traversals' times (a log of
-    another day, or of another clock) is no source: the records' occupancy column is used instead.
+    goes to ``baseline``. A ``traffic`` lookup answers where it knows a traversal's time and the
+    records' occupancy column fills the rest; one that knows none of them (a log of another day,
+    or of another clock) is no source at all, and route choice then has no traffic either.
     """
-    if traffic is not None and len(traversals) and (_traffic_codes(traffic(traversals.edge, traversals.time_start), len(traversals)) < 0).all():
-        traffic = None
+    column, looked_up = traffic_codes_by_source(traversals, traffic, config.traffic_high_occupancy, config.traffic_at)
+    if looked_up is not None and not (looked_up >= 0).any():
+        traffic, looked_up = None, None
+    from_lookup = looked_up is not None and bool((looked_up >= 0).any())
+    from_column = bool(((column >= 0) & (looked_up < 0 if looked_up is not None else True)).any())
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
     counted = long_enough & ~constrained
@@ -518,8 +537,8 @@ def profile_traversals(
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
     profile.short_traversals_skipped = int((~long_enough).sum())
     profile.constrained_traversals_skipped = int(constrained.sum())
-    has_occupancy = bool((~np.isnan(traversals.mean_occupancy)).any())
-    profile.traffic_source = "lookup" if traffic is not None else "occupancy column" if has_occupancy else "none"
+    profile.traffic_source = ("lookup and occupancy column" if from_lookup and from_column else "lookup" if from_lookup
+                              else "occupancy column" if from_column else "none")
     if config.method == NORMAL_SHARE:
         return profile
     settings = config.route_choice

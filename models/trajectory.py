@@ -560,7 +560,9 @@ def iter_matched_blocks(
 
     A block ends where a trace does: before a new trip or after a time gap longer than the
     matcher's ``max_gap_s``, where matching and traversals restart anyway, so the blocks give what
-    the whole file would. A trace longer than ``max_block_rows`` is cut where the block fills.
+    the whole file would. A trace longer than ``max_block_rows`` (it has no such place for a
+    million rows) is cut once the block holds more: where its edge last changed, or for positions,
+    which have no edge yet, at the block's end, where the matcher then restarts.
     Blocks hold usable rows only; unmatched positions go into ``report`` as bad rows, and
     ``report.usable_rows`` counts what was yielded.
     """
@@ -588,8 +590,14 @@ def iter_matched_blocks(
             pending.append(chunk)
             pending_rows += len(chunk)
             if pending_rows > max_block_rows:
-                yield from _usable(_match_block(TrajectoryRecords.concatenate(pending), report, network, config))
-                pending, pending_rows = [], 0
+                # A trace that long is cut where its edge last changed, so no traversal is split
+                # (positions have no edge yet: they are cut here, and the matcher restarts).
+                block = TrajectoryRecords.concatenate(pending)
+                changes = np.flatnonzero(np.diff(block.edge) != 0)
+                cut = int(changes[-1]) + 1 if len(changes) else len(block)
+                yield from _usable(_match_block(block.take(slice(0, cut)), report, network, config))
+                rest = block.take(slice(cut, None))
+                pending, pending_rows = ([rest], len(rest)) if len(rest) else ([], 0)
     if pending_rows:
         yield from _usable(_match_block(TrajectoryRecords.concatenate(pending), report, network, config))
 

@@ -40,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     profile.add_argument("--json", action="store_true", help="print the profile and parse report as JSON")
     profile.add_argument("--traffic-log", type=Path, metavar="FILE",
                          help="per-edge occupancy (and travel time) over the history's clock, an .npz of OccupancyLog.save; "
-                              "without it route choice leaves traffic unknown")
+                              "without it, or when it holds none of the history's times, route choice leaves traffic unknown")
     profile.add_argument("--method", choices=("route-choice", "normal-share"), default="route-choice",
                          help="which method's answer the profile gives (default route-choice; the other is shown beside it)")
     profile.add_argument("--min-usable-share", type=float, default=0.5, metavar="S",
@@ -85,6 +85,10 @@ def run_profile(args: argparse.Namespace) -> int:
         profile, report = profile_trajectory_file(args.trajectories, network, traffic, config=config)
     except IsADirectoryError:
         raise EdgerouteError(f"--trajectories {args.trajectories} is a folder; give one driver's CSV or JSON Lines file") from None
+    if traffic is not None and "lookup" not in profile.traffic_source:
+        span = f"its rows span {traffic.times[0]:g}-{traffic.times[-1]:g} s" if len(traffic.times) else "it has no rows"
+        print(f"edgeroute: warning: --traffic-log {args.traffic_log} holds none of the history's times ({span}); "
+              f"traffic comes from {profile.traffic_source}", file=sys.stderr)
     if args.json:
         print(json.dumps({"profile": profile.to_dict(), "report": report.to_dict()}, indent=2))
     else:

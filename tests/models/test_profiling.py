@@ -315,14 +315,23 @@ def test_a_lookup_that_knows_no_traversal_leaves_the_occupancy_column_as_the_sou
     elsewhere = OccupancyLog(log.times + 1e6, log.occupancy)  # another clock: no row before any traversal
     profile = profile_driver(records, net, elsewhere, config=BASELINE)
     assert profile.traffic_source == "occupancy column" and profile.preferences == PREFERRED
+    # A log of the first half only: it answers there, and the column fills the rest.
+    half = len(log.times) // 2
+    partial = OccupancyLog(log.times[:half], log.occupancy[:half], max_age_s=10.0)
+    profile = profile_driver(records, net, partial, config=BASELINE)
+    assert profile.traffic_source == "lookup and occupancy column" and profile.preferences == PREFERRED
     records.occupancy[:] = np.nan
     assert profile_driver(records, net, elsewhere, config=BASELINE).traffic_source == "none"
+    assert profile_driver(records, net, partial, config=BASELINE).traffic_source == "lookup"
 
 
 def test_occupancy_log_saves_and_loads(tmp_path: Path) -> None:
     log = OccupancyLog(np.array([0.0, 60.0]), np.array([[0.1, 0.9], [0.5, 0.2]]), travel_time=np.array([[5.0, 9.0], [6.0, 7.0]]))
     again = OccupancyLog.load(log.save(tmp_path / "log.npz"), num_edges=2)
     np.testing.assert_array_equal(again.occupancy, log.occupancy)
+    assert again.max_age_s is None and again.high_occupancy == log.high_occupancy
+    aged = OccupancyLog.load(OccupancyLog(log.times, log.occupancy, high_occupancy=0.4, max_age_s=90.0).save(tmp_path / "aged.npz"))
+    assert aged.max_age_s == 90.0 and aged.high_occupancy == 0.4
     assert again.travel_time_at(61.0).tolist() == [6.0, 7.0] and again.travel_time_at(-1.0) is None
     with pytest.raises(TrajectoryError, match="network has 3 edges"):
         OccupancyLog.load(tmp_path / "log.npz", num_edges=3)

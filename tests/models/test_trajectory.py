@@ -311,15 +311,18 @@ def test_positions_match_the_same_in_small_chunks(tmp_path: Path, net: RoadNetwo
         assert np.array_equal(getattr(chunked, col), getattr(whole, col)), col
 
 
-def test_a_trace_longer_than_a_block_is_cut_where_it_fills(tmp_path: Path, net: RoadNetwork) -> None:
+def test_a_trace_longer_than_a_block_is_cut_where_its_edge_changes(tmp_path: Path, net: RoadNetwork) -> None:
     # One trip of 100 rows with a 10 s gap after row 45: a block ends at the gap (where matching
-    # and traversals restart anyway), and the 55 rows after it fill a block of at most 50.
+    # and traversals restart anyway). The 55 rows after it, on e1 then e2 from row 70, hold no
+    # such place: once more than 50 are pending the block is cut where the edge changed, so the
+    # traversal on e2 is never split.
     times = [i / 10 + (10.0 if i >= 45 else 0.0) for i in range(100)]
-    path = write(tmp_path, "long.csv", [HEADER] + [row(t) for t in times])
+    path = write(tmp_path, "long.csv", [HEADER] + [row(t, "e1" if i < 70 else "e2") for i, t in enumerate(times)])
     report = ParseReport(path=str(path), format="csv")
-    blocks = list(iter_matched_blocks(path, net, report, chunk_rows=20, max_block_rows=50))
-    assert [len(b) for b in blocks] == [45, 55] and report.usable_rows == 100
+    blocks = list(iter_matched_blocks(path, net, report, chunk_rows=10, max_block_rows=50))
+    assert [len(b) for b in blocks] == [45, 25, 30] and report.usable_rows == 100
     assert np.array_equal(np.concatenate([b.line for b in blocks]), np.arange(2, 102))
+    assert [set(b.edge.tolist()) for b in blocks[1:]] == [{0}, {1}]
 
 
 def test_a_report_lists_the_first_bad_rows_and_counts_them_all() -> None:
