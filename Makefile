@@ -59,6 +59,9 @@ bench: $(DEFAULT_SCENARIO)/scenario.json redis-server chromium
 	$(BIN)/python bench/drivers_sumo.py --hours 24 --periods morning afternoon evening --out bench/drivers_sumo_allday.json
 	# Held-out drivers (issue 16): SUMO vehicle types and effort routing, fresh seed; about 15 minutes.
 	$(BIN)/python bench/drivers_heldout.py
+	$(BIN)/python bench/drivers_heldout.py --hours 1 --sample-hz 10 --out bench/drivers_heldout_10hz.json
+	# The side-by-side with the code before streaming (bench/drivers_large.json) needs --baseline-tree (docs/trajectories.md).
+	$(BIN)/python bench/drivers_large.py --modes streamed --out bench/drivers_large_streamed.json
 	# Closed loop, one seed (about 5 minutes; docs/closed-loop.md gives the full run's command).
 	$(BIN)/edgeroute fleet evaluate --scenario scenarios/bench-lust-crop --bundles bundles/lust-crop \
 	    --levels calibrated=1.0,heavy=1.3 --shares 0.3 --seeds 5000 --window-s 600 --drain-s 600 --out bench/closed-loop
