@@ -346,7 +346,8 @@ def embedded_env(scenario_dir: Path, bundles_dir: Path, period: str) -> dict[str
         "EDGEROUTE_SCENARIO_DIR": str(scenario_dir), "EDGEROUTE_BUNDLES_DIR": str(bundles_dir),
         "EDGEROUTE_BUILD_SCENARIO": "false", "EDGEROUTE_PERIOD": period, "EDGEROUTE_BRIDGE_SPEED": "1",
         "EDGEROUTE_VEHICLE_KEYS": VEHICLE_KEY, "EDGEROUTE_OPERATOR_KEYS": OPERATOR_KEY, "EDGEROUTE_TORCH_THREADS": "1",
-        "EDGEROUTE_MAX_IN_FLIGHT": "100000",
+        "EDGEROUTE_MAX_IN_FLIGHT": "100000", "EDGEROUTE_BRIDGE": "true",
+        "REDIS_URL": "", "EDGEROUTE_REDIS_URL": "",  # a shell's REDIS_URL would make it an edge node
     }  # fmt: skip
 
 

@@ -347,10 +347,12 @@ def traversal_attribute_codes(
     (occupancy column), "mean" at its mid time or as the mean over its samples. The lookup answers
     where it knows the time; the records' occupancy column, where they have one, fills the rest.
     """
-    edge = traversals.edge
-    codes = np.empty((len(edge), len(ATTRIBUTES)), dtype=np.int8)
-    codes[:, :3] = static_attribute_codes(network, edge)
-    column, looked_up = traffic_codes_by_source(traversals, traffic, high_occupancy, traffic_at)
+    return _attribute_codes(traversals, network, *traffic_codes_by_source(traversals, traffic, high_occupancy, traffic_at))
+
+
+def _attribute_codes(traversals: Traversals, network: RoadNetwork, column: np.ndarray, looked_up: np.ndarray | None) -> np.ndarray:
+    codes = np.empty((len(traversals), len(ATTRIBUTES)), dtype=np.int8)
+    codes[:, :3] = static_attribute_codes(network, traversals.edge)
     codes[:, 3] = column if looked_up is None else np.where(looked_up >= 0, looked_up, column)
     return codes
 
@@ -524,14 +526,15 @@ def profile_traversals(
     or of another clock) is no source at all, and route choice then has no traffic either.
     """
     column, looked_up = traffic_codes_by_source(traversals, traffic, config.traffic_high_occupancy, config.traffic_at)
-    if looked_up is not None and not (looked_up >= 0).any():
+    missed = looked_up is not None and not (looked_up >= 0).any()  # a log of another day or clock
+    if missed:
         traffic, looked_up = None, None
     from_lookup = looked_up is not None and bool((looked_up >= 0).any())
     from_column = bool(((column >= 0) & (looked_up < 0 if looked_up is not None else True)).any())
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
     counted = long_enough & ~constrained
-    codes = traversal_attribute_codes(traversals, network, traffic, config.traffic_high_occupancy, config.traffic_at)
+    codes = _attribute_codes(traversals, network, column, looked_up)
     profile = identify_preferences(codes[counted], traversals.aggressive[counted], config)
     profile.records = int(records)
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
@@ -549,7 +552,9 @@ def profile_traversals(
     fit = fit_route_choice(choices, settings)
     if traffic is None:
         fit.preferences["traffic"], fit.confidence["traffic"] = UNKNOWN, 0.0
-        fit.reasons["traffic"] = "no traffic source for the alternatives (give an occupancy log)"
+        fit.reasons["traffic"] = ("the traffic log holds none of the history's times, so the alternatives have no traffic "
+                                  "(give a log of the same clock and day)" if missed else
+                                  "no traffic source for the alternatives (give an occupancy log)")
     profile.baseline = {"method": NORMAL_SHARE, "preferences": profile.preferences, "confidence": profile.confidence,
                         "reasons": profile.reasons, "priorities": list(profile.priorities)}
     profile.preferences, profile.confidence, profile.reasons = fit.preferences, fit.confidence, fit.reasons

@@ -596,7 +596,7 @@ def iter_matched_blocks(
                 changes = np.flatnonzero(np.diff(block.edge) != 0)
                 cut = int(changes[-1]) + 1 if len(changes) else len(block)
                 yield from _usable(_match_block(block.take(slice(0, cut)), report, network, config))
-                rest = block.take(slice(cut, None))
+                rest = block.take(np.arange(cut, len(block)))  # a copy: a view would keep the whole block alive
                 pending, pending_rows = ([rest], len(rest)) if len(rest) else ([], 0)
     if pending_rows:
         yield from _usable(_match_block(TrajectoryRecords.concatenate(pending), report, network, config))

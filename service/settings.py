@@ -166,6 +166,11 @@ class Settings(BaseSettings):
     """A stream connection that cannot take one message within this long is dropped."""
     sse_keepalive_s: float = Field(default=15.0, gt=0, le=300)
     """Seconds between SSE comment lines that keep idle proxies from closing the stream."""
+    http: Literal["auto", "httptools", "h11"] = "auto"
+    """uvicorn's HTTP parser for ``edgeroute serve``: auto takes httptools (C), h11 is the pure-Python
+    fallback that fell behind under overload (bench/overload_h11.json)."""
+    loop: Literal["auto", "uvloop", "asyncio"] = "auto"
+    """uvicorn's event loop for ``edgeroute serve``: auto takes uvloop where it is installed."""
     shutdown_grace_s: float = Field(default=5.0, gt=0, le=300)
     """Seconds ``edgeroute serve`` waits at shutdown for open requests before it cancels them: event
     streams (a vehicle's, the operator map's) stay open for as long as their client listens."""

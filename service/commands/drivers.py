@@ -88,7 +88,7 @@ def run_profile(args: argparse.Namespace) -> int:
     if traffic is not None and "lookup" not in profile.traffic_source:
         span = f"its rows span {traffic.times[0]:g}-{traffic.times[-1]:g} s" if len(traffic.times) else "it has no rows"
         print(f"edgeroute: warning: --traffic-log {args.traffic_log} holds none of the history's times ({span}); "
-              f"traffic comes from {profile.traffic_source}", file=sys.stderr)
+              f"route choice has no traffic, and the normal-share rule's comes from: {profile.traffic_source}", file=sys.stderr)
     if args.json:
         print(json.dumps({"profile": profile.to_dict(), "report": report.to_dict()}, indent=2))
     else:

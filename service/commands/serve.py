@@ -64,7 +64,7 @@ def run_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     common = {
         "host": args.host, "port": args.port, "log_level": args.log_level, "proxy_headers": True,
-        "timeout_graceful_shutdown": settings.shutdown_grace_s,
+        "timeout_graceful_shutdown": settings.shutdown_grace_s, "http": settings.http, "loop": settings.loop,
     }  # fmt: skip
     if args.workers > 1:
         from service.metrics import multiprocess_dir

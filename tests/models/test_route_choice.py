@@ -274,3 +274,12 @@ def test_a_streamed_file_profiles_as_the_whole_history(tmp_path: Path) -> None:
     assert report.usable_rows == len(records) == streamed.records
     assert streamed.to_dict() == expected.to_dict()
     assert streamed.trips == 60 and streamed.preferences["road_type"] == "curved"
+
+
+def test_a_traffic_log_of_another_clock_says_so_in_the_reason() -> None:
+    net = ladder_network()
+    records = ladder_history(net, 3.0, trips=40, seed=4)
+    elsewhere = OccupancyLog(np.array([1e9]), np.zeros((1, net.num_edges)))
+    profile = profile_driver(records, net, elsewhere, config=FAST, alternatives=ladder_alternatives(net))
+    assert profile.preferences["traffic"] == UNKNOWN and "holds none of the history's times" in profile.reasons["traffic"]
+    assert profile.traffic_source == "none"  # the ladder's records carry no occupancy either

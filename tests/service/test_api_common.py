@@ -390,6 +390,16 @@ def test_settings_parse_comma_separated_keys_and_bindings(clean_env: pytest.Monk
     assert settings.embedded and settings.keys_configured
 
 
+def test_the_http_parser_and_loop_default_to_uvicorns_choice_and_refuse_unknown_names(clean_env: pytest.MonkeyPatch) -> None:
+    assert (Settings().http, Settings().loop) == ("auto", "auto")
+    clean_env.setenv("EDGEROUTE_HTTP", "h11")
+    clean_env.setenv("EDGEROUTE_LOOP", "asyncio")
+    assert (Settings().http, Settings().loop) == ("h11", "asyncio")
+    clean_env.setenv("EDGEROUTE_HTTP", "fast")
+    with pytest.raises(ValueError, match="httptools"):
+        Settings()
+
+
 def test_each_tuning_default_has_one_value_for_the_service_and_the_modules() -> None:
     import inspect
 
