@@ -175,8 +175,8 @@ class DriverProfile:
     baseline: dict[str, Any] | None = None
     route_choice: dict[str, Any] | None = None
     traffic_source: str = "none"
-    """Where the traversals' traffic came from: "lookup" (a log given to the profiler; the service
-    names its own record "node live state"), "occupancy column" (the records' own), both
+    """Where the traversals' traffic came from: the lookup's ``source_name`` ("lookup" unless it has
+    one; the service's own record is "node live state"), "occupancy column" (the records' own), both
     ("lookup and occupancy column": the column where the lookup knew no row), or "none"."""
 
     @property
@@ -245,10 +245,12 @@ class OccupancyLog:
     """
 
     def __init__(self, times: np.ndarray, occupancy: np.ndarray, high_occupancy: float = TRAFFIC_HIGH_OCCUPANCY,
-                 travel_time: np.ndarray | None = None, max_age_s: float | None = None) -> None:
+                 travel_time: np.ndarray | None = None, max_age_s: float | None = None, source_name: str = "lookup") -> None:
         if max_age_s is not None and not max_age_s > 0:
             raise ValueError(f"max_age_s must be positive or None, got {max_age_s}")
         self.max_age_s = max_age_s
+        self.source_name = source_name
+        """What a profile's ``traffic_source`` calls this log."""
         self.times = np.asarray(times, dtype=np.float64)
         self.occupancy = np.asarray(occupancy, dtype=np.float32)
         if self.occupancy.ndim != 2 or self.occupancy.shape[0] != len(self.times):
@@ -530,7 +532,7 @@ def profile_traversals(
     if missed:
         traffic, looked_up = None, None
     from_lookup = looked_up is not None and bool((looked_up >= 0).any())
-    from_column = bool(((column >= 0) & (looked_up < 0 if looked_up is not None else True)).any())
+    from_column = bool((column >= 0).any() if looked_up is None else ((column >= 0) & (looked_up < 0)).any())
     long_enough = traversals.samples >= config.min_traversal_samples
     constrained = long_enough & traversals.constrained & (not config.count_constrained)
     counted = long_enough & ~constrained
@@ -540,7 +542,8 @@ def profile_traversals(
     profile.hours = float((traversals.time_end - traversals.time_start).sum() / 3600.0)
     profile.short_traversals_skipped = int((~long_enough).sum())
     profile.constrained_traversals_skipped = int(constrained.sum())
-    profile.traffic_source = ("lookup and occupancy column" if from_lookup and from_column else "lookup" if from_lookup
+    lookup = getattr(traffic, "source_name", "lookup")
+    profile.traffic_source = (f"{lookup} and occupancy column" if from_lookup and from_column else lookup if from_lookup
                               else "occupancy column" if from_column else "none")
     if config.method == NORMAL_SHARE:
         return profile

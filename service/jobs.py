@@ -45,7 +45,6 @@ def profile_file(path: Path, network: RoadNetwork, history: TrafficHistory | Non
     history timed on another clock does not meet; its own occupancy column is used then."""
     traffic = history.log() if history is not None else None
     profile, report = profile_trajectory_file(path, network, traffic)
-    profile.traffic_source = profile.traffic_source.replace("lookup", "node live state")
     return profile.to_dict(), report.to_dict()
 
 

@@ -59,5 +59,5 @@ class TrafficHistory:
             return None
         return OccupancyLog(
             np.array([t for t, _, _ in rows]), np.stack([o for _, o, _ in rows]),
-            travel_time=np.stack([tt for _, _, tt in rows]), max_age_s=2.0 * self.interval_s,
+            travel_time=np.stack([tt for _, _, tt in rows]), max_age_s=2.0 * self.interval_s, source_name="node live state",
         )  # fmt: skip
